@@ -1,0 +1,209 @@
+"""TSDF fusion of refined depth maps into a mesh (open3d's tensor ``VoxelBlockGrid``).
+
+open3d 0.20's legacy ``ScalableTSDFVolume`` silently returns an empty mesh, so the tensor API is
+used. It has no per-pixel weights: confidence acts as a threshold (pixels below
+``min_confidence`` are not integrated).
+
+Scale. COLMAP scenes have arbitrary units, so every length is chosen from the data:
+
+- voxel size = ``voxel_pixels`` (2) times the pixel footprint at the median depth,
+  ``median(depth) / f``: finer voxels than the pixels leave holes between rays, coarser ones blur;
+  it is kept above ``extent / 2048`` (``extent`` from the sparse points or the camera centres and
+  depths) so that memory stays bounded;
+- truncation = ``trunc_voxels`` (5) voxels: a few times the depth noise of refined maps;
+- maximum depth = 1.05 x the 99th percentile of the valid depths (drops far-away fill, e.g. sky).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from idnrefine.errors import IdnError
+from idnrefine.io.atomic import atomic_path, write_text_atomic
+from idnrefine.io.view import Scene
+
+Progress = Callable[[str, int, int], None]
+
+
+@dataclass
+class FusionParams:
+    """Resolved fusion parameters (in scene units)."""
+
+    voxel_size: float
+    trunc_voxels: float
+    max_depth: float
+    min_confidence: float
+    weight_threshold: float
+    device: str
+
+
+def _valid_depths(scene: Scene, min_confidence: float) -> np.ndarray:
+    vals = []
+    for v in scene.views:
+        if v.depth is None:
+            continue
+        m = np.isfinite(v.depth) & (v.depth > 0)
+        if v.confidence is not None:
+            m &= v.confidence >= min_confidence
+        d = v.depth[m]
+        if d.size > 20000:  # a fixed subsample keeps percentiles cheap on big maps
+            d = d[:: d.size // 20000]
+        vals.append(d)
+    return np.concatenate(vals) if vals else np.zeros(0, np.float32)
+
+
+def choose_params(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: float = 5.0,
+                  max_depth: float | None = None, min_confidence: float = 0.0, voxel_pixels: float = 2.0,
+                  device: str = "auto") -> FusionParams:
+    """Fusion parameters from the scene's own scale (see the module docstring)."""
+    d = _valid_depths(scene, min_confidence)
+    if d.size == 0:
+        raise IdnError("no valid depth to fuse (every pixel missing or below --min-confidence)", scene.root)
+    med = float(np.median(d))
+    if voxel_size is None:
+        f = float(np.median([math.sqrt(v.K[0, 0] * v.K[1, 1]) for v in scene.views]))
+        voxel_size = voxel_pixels * med / f
+        if scene.points is not None and len(scene.points) > 3:
+            lo, hi = np.percentile(scene.points, [2, 98], axis=0)
+            extent = float(np.linalg.norm(hi - lo))
+        else:
+            c = np.stack([v.center for v in scene.views])
+            extent = float(np.linalg.norm(c.max(0) - c.min(0))) + 2.0 * float(np.percentile(d, 95))
+        voxel_size = max(voxel_size, extent / 2048.0)
+    if voxel_size <= 0 or not math.isfinite(voxel_size):
+        raise IdnError(f"voxel size must be positive, got {voxel_size}")
+    if max_depth is None:
+        max_depth = 1.05 * float(np.percentile(d, 99))
+    n = len(scene.views)
+    dev = _device(device)
+    # a surface seen by one view only is noise-prone; ask for two where there are two
+    weight = 1.5 if n >= 2 else 0.5
+    return FusionParams(float(voxel_size), float(trunc_voxels), float(max_depth), float(min_confidence), weight, dev)
+
+
+def _device(device: str) -> str:
+    import open3d.core as o3c
+
+    if device == "auto":
+        return "CUDA:0" if o3c.cuda.is_available() else "CPU:0"
+    if device == "cuda":
+        if not o3c.cuda.is_available():
+            raise IdnError("--device cuda: this open3d build has no CUDA (open3d-cpu); use --device cpu")
+        return "CUDA:0"
+    if device == "cpu":
+        return "CPU:0"
+    raise IdnError(f"unknown device {device!r} (expected auto, cpu or cuda)")
+
+
+def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: float = 5.0,
+               max_depth: float | None = None, min_confidence: float = 0.0, device: str = "auto",
+               progress: Progress | None = None):
+    """Integrate every view's depth (and colour) into a TSDF and extract a mesh and a point cloud.
+
+    Args:
+        scene: views with ``depth`` (``confidence`` optional), ``image``, ``K``, ``cam_from_world``.
+        voxel_size, trunc_voxels, max_depth, min_confidence: see :func:`choose_params`.
+        device: ``auto``, ``cpu`` or ``cuda``.
+        progress: ``progress("fuse", done, total)``.
+    Returns:
+        ``(mesh, cloud, params)``: open3d legacy ``TriangleMesh``, ``PointCloud`` and the resolved
+        :class:`FusionParams`.
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    p = choose_params(scene, voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth,
+                      min_confidence=min_confidence, device=device)
+    dev = o3c.Device(p.device)
+    pixels = sum(v.height * v.width for v in scene.views)
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_channels=((1), (1), (3)), voxel_size=p.voxel_size, block_resolution=16,
+        block_count=int(min(max(20000, pixels // 32), 400000)), device=dev)
+    n = len(scene.views)
+    for i, v in enumerate(scene.views):
+        if v.depth is None:
+            continue
+        d = np.where(np.isfinite(v.depth) & (v.depth > 0), v.depth, 0).astype(np.float32)
+        if v.confidence is not None and p.min_confidence > 0:
+            d = np.where(v.confidence >= p.min_confidence, d, 0).astype(np.float32)
+        if not (d > 0).any():
+            continue
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d), device=dev))
+        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(v.image.astype(np.float32) / 255.0), device=dev))
+        K = o3c.Tensor(np.asarray(v.K, dtype=np.float64))
+        T = o3c.Tensor(np.asarray(v.cam_from_world, dtype=np.float64))
+        blocks = vbg.compute_unique_block_coordinates(depth, K, T, 1.0, p.max_depth, p.trunc_voxels)
+        vbg.integrate(blocks, depth, color, K, T, 1.0, p.max_depth, p.trunc_voxels)
+        if progress:
+            progress("fuse", i + 1, n)
+    mesh = vbg.extract_triangle_mesh(weight_threshold=p.weight_threshold).to_legacy()
+    cloud = vbg.extract_point_cloud(weight_threshold=p.weight_threshold).to_legacy()
+    return mesh, cloud, p
+
+
+def fuse_workspace(root: str | Path, mesh_path: str | Path, *, points_path: str | Path | None = None,
+                   voxel_size: float | None = None, trunc_voxels: float = 5.0, max_depth: float | None = None,
+                   min_confidence: float = 0.0, device: str = "auto", images: list[str] | None = None,
+                   progress: Progress | None = None) -> dict:
+    """Fuse an output workspace of ours into a mesh (PLY, atomic) and a JSON summary beside it.
+
+    Args:
+        root: an output workspace (``read_output_workspace``).
+        mesh_path: where to write the mesh (``.ply``); the summary goes to ``mesh_path.with_suffix(".json")``.
+        points_path: optionally also write the fused point cloud there.
+        others: see :func:`fuse_scene`.
+    Returns:
+        the summary: vertices, triangles, bounds, parameters, seconds.
+    """
+    import open3d as o3d
+
+    from idnrefine.io.workspace import read_output_workspace
+
+    t0 = time.perf_counter()
+    mesh_path = Path(mesh_path)
+    if mesh_path.suffix.lower() != ".ply":
+        raise IdnError("mesh must be written as .ply", mesh_path)
+    scene = read_output_workspace(root, images=images)
+    if not scene.views:
+        raise IdnError("output workspace has no refined views to fuse", root)
+    mesh, cloud, p = fuse_scene(scene, voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth,
+                                min_confidence=min_confidence, device=device, progress=progress)
+    nv, nt = len(mesh.vertices), len(mesh.triangles)
+    if nv == 0:
+        raise IdnError("fusion produced an empty mesh (try a larger --voxel-size or a lower --min-confidence)", root)
+    with atomic_path(mesh_path) as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
+            raise IdnError("could not write the mesh", mesh_path)
+    if points_path is not None:
+        points_path = Path(points_path)
+        with atomic_path(points_path) as tmp:
+            if not o3d.io.write_point_cloud(str(tmp), cloud):
+                raise IdnError("could not write the point cloud", points_path)
+    V = np.asarray(mesh.vertices)
+    summary = {
+        "workspace": str(Path(root)),
+        "mesh": str(mesh_path),
+        "points": None if points_path is None else str(points_path),
+        "views": len(scene.views),
+        "vertices": int(nv),
+        "triangles": int(nt),
+        "point_count": int(len(cloud.points)),
+        "bounds": {"min": V.min(0).tolist(), "max": V.max(0).tolist()},
+        "voxel_size": p.voxel_size,
+        "truncation": p.voxel_size * p.trunc_voxels,
+        "max_depth": p.max_depth,
+        "min_confidence": p.min_confidence,
+        "weight_threshold": p.weight_threshold,
+        "device": p.device,
+        "seconds": round(time.perf_counter() - t0, 3),
+    }
+    write_text_atomic(mesh_path.with_suffix(".json"), json.dumps(summary, indent=2))
+    return summary

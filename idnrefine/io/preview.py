@@ -1,0 +1,110 @@
+"""Colourised previews and the side-by-side strip.
+
+- Depth: the turbo colour map (OpenCV's ``COLORMAP_TURBO``) over a robust range, by default the
+  2nd-98th percentiles of the valid depth; near = blue, far = red; missing depth is black.
+- Normals (camera frame, facing the camera, so ``n_z < 0``): ``RGB = (n + 1) / 2``. Red grows
+  with ``n_x`` (surface facing right in the image), green with ``n_y`` (facing down), and a
+  surface that faces the camera straight on, ``n = (0, 0, -1)``, is ``(128, 128, 0)`` olive;
+  missing normals (zero vector) are black.
+- Confidence: grey, 0 = black, 1 = white.
+
+The strip is ``image | input depth | depth | normal | confidence``, the two depths sharing ONE
+range (that of the output depth, else of the input) so that their colours compare.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from idnrefine.errors import IdnError
+from idnrefine.io.atomic import write_bytes_atomic
+
+PERCENTILES = (2.0, 98.0)
+
+
+def depth_range(depth: np.ndarray | None) -> tuple[float, float] | None:
+    """The robust (2nd, 98th percentile) range of the valid depth, or None if there is none."""
+    if depth is None:
+        return None
+    d = np.asarray(depth, dtype=np.float64)
+    valid = d[np.isfinite(d) & (d > 0)]
+    if valid.size == 0:
+        return None
+    lo, hi = np.percentile(valid, PERCENTILES)
+    return float(lo), float(hi)
+
+
+def colorize_depth(depth: np.ndarray, lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """``(H, W)`` depth -> ``(H, W, 3)`` uint8 RGB (turbo; missing black).
+
+    ``lo``/``hi`` default to the 2nd/98th percentiles of the valid depth; values outside are
+    clamped.
+    """
+    d = np.asarray(depth, dtype=np.float64)
+    valid = np.isfinite(d) & (d > 0)
+    if lo is None or hi is None:
+        r = depth_range(d) or (0.0, 1.0)
+        lo = r[0] if lo is None else lo
+        hi = r[1] if hi is None else hi
+    span = hi - lo if hi > lo else 1.0
+    t = np.clip((np.where(valid, d, lo) - lo) / span, 0.0, 1.0)
+    rgb = cv2.applyColorMap(np.rint(t * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
+    rgb = np.ascontiguousarray(rgb)
+    rgb[~valid] = 0
+    return rgb
+
+
+def colorize_normal(normal: np.ndarray) -> np.ndarray:
+    """``(H, W, 3)`` camera-frame normals -> ``(H, W, 3)`` uint8, ``(n + 1) / 2``; missing black."""
+    n = np.asarray(normal, dtype=np.float64)
+    finite = np.all(np.isfinite(n), axis=-1)
+    n = np.where(finite[..., None], n, 0.0)
+    valid = finite & (np.linalg.norm(n, axis=-1) > 1e-6)
+    rgb = np.rint(np.clip((n + 1.0) * 0.5, 0.0, 1.0) * 255).astype(np.uint8)
+    rgb[~valid] = 0
+    return rgb
+
+
+def colorize_confidence(conf: np.ndarray) -> np.ndarray:
+    """``(H, W)`` confidence in [0, 1] -> ``(H, W, 3)`` uint8 grey (non-finite = black)."""
+    c = np.asarray(conf, dtype=np.float64)
+    g = np.rint(np.clip(np.where(np.isfinite(c), c, 0.0), 0.0, 1.0) * 255).astype(np.uint8)
+    return np.repeat(g[..., None], 3, axis=-1)
+
+
+def preview_strip(image: np.ndarray | None, input_depth: np.ndarray | None, depth: np.ndarray,
+                  normal: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+    """``image | input depth | depth | normal | confidence`` -> ``(H, 5W, 3)`` uint8.
+
+    Both depths use the same range (robust range of ``depth``, else of ``input_depth``). A
+    missing image or input depth is a black panel. All inputs must share ``(H, W)``.
+    """
+    h, w = np.shape(depth)[:2]
+    black = np.zeros((h, w, 3), np.uint8)
+    rng = depth_range(depth) or depth_range(input_depth) or (0.0, 1.0)
+    panels = [
+        black if image is None else np.asarray(image, np.uint8),
+        black if input_depth is None else colorize_depth(input_depth, *rng),
+        colorize_depth(depth, *rng),
+        colorize_normal(normal),
+        colorize_confidence(confidence),
+    ]
+    for p in panels:
+        if p.shape[:2] != (h, w):
+            raise ValueError(f"preview panels must all be {w}x{h}, got {p.shape[1]}x{p.shape[0]}")
+    return np.concatenate(panels, axis=1)
+
+
+def save_png(path: str | Path, rgb: np.ndarray) -> Path:
+    """Write an ``(H, W, 3)`` uint8 RGB (or ``(H, W)`` grey) image as PNG, atomically."""
+    a = np.asarray(rgb)
+    if a.dtype != np.uint8:
+        raise ValueError(f"save_png wants uint8, got {a.dtype}")
+    bgr = a[..., ::-1] if a.ndim == 3 else a
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr))
+    if not ok:
+        raise IdnError("PNG encoding failed", path)
+    return write_bytes_atomic(path, buf.tobytes())

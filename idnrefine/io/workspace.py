@@ -1,0 +1,382 @@
+"""The output workspace: a valid COLMAP dense workspace plus our extras (``docs/formats.md``).
+
+::
+
+    ROOT/
+      images/NAME                          the (pinhole) images, written once
+      sparse/{cameras,images,points3D,rigs,frames}.bin   PINHOLE model built from the Scene
+      stereo/patch-match.cfg, fusion.cfg   the image list, as COLMAP's image_undistorter writes it
+      stereo/depth_maps/NAME.geometric.bin   refined depth (camera z), COLMAP array
+      stereo/normal_maps/NAME.geometric.bin  refined normals (camera frame, facing the camera)
+      stereo/confidence_maps/NAME.bin        confidence in [0, 1]
+      maps/NAME.{depth,normal,confidence}.{png,exr,npy,pfm}   optional copies (``formats=``)
+      maps/format.json                     the PNG depth scale
+      previews/NAME.png                    strip: image | input depth | depth | normal | confidence
+      previews/NAME.{depth,normal,confidence}.png
+      summary.json
+
+``pycolmap.stereo_fusion(out, ROOT, input_type="geometric")`` runs on it unchanged. COLMAP's
+fusion picks the neighbours of each image from the sparse points they share, so ``sparse/``
+carries the Scene's points with their tracks (observations are the projections of the points);
+a Scene without points (posed folders) gets points made from the views' input ``depth``
+(:func:`points_from_depth`); if it has none either, call
+:meth:`OutputWorkspace.add_points_from_maps` once the refined maps are written.
+
+Every file is written atomically (temporary name, then rename), so a view whose files all exist
+is complete: :meth:`OutputWorkspace.is_done` is the resume test, and the preview strip, written
+last, marks a finished view.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from idnrefine.errors import IdnError
+from idnrefine.io import colmap_dense
+from idnrefine.io.atomic import write_bytes_atomic, write_text_atomic
+from idnrefine.io.colmap import _model_views, read_normal_map
+from idnrefine.io.maps import check_shape, clean, save_map
+from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, depth_range,
+                                  preview_strip, save_png)
+from idnrefine.io.view import Scene
+
+MAP_FORMATS = ("png", "exr", "npy", "pfm")
+_KIND_SUFFIX = {"png": ".png", "exr": ".exr", "npy": ".npy", "pfm": ".pfm"}
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def points_from_depth(scene: Scene, max_per_view: int = 1000, rel_tol: float = 0.05
+                      ) -> tuple[np.ndarray | None, list[np.ndarray | None]]:
+    """Sparse world points made from the views' ``depth`` (never ``gt_depth``: ground truth must
+    not leak into an output).
+
+    Each view contributes about ``max_per_view`` pixels on a regular grid, unprojected to the
+    world. A point is observed by every view it projects into, in front of the camera and, where
+    that view has depth, within ``rel_tol`` (relative) of the depth there (a cheap occlusion test).
+
+    Returns:
+        ``points (N, 3)`` (None when no view has depth) and per view the ``(M,)`` indices of the
+        points it observes.
+    """
+    chunks = []
+    for v in scene.views:
+        d = v.depth
+        if d is None:
+            continue
+        h, w = d.shape
+        step = max(1, int(np.ceil(np.sqrt(h * w / max(max_per_view, 1)))))
+        vv, uu = np.mgrid[step // 2:h:step, step // 2:w:step]
+        z = np.asarray(d, np.float64)[vv, uu]
+        ok = np.isfinite(z) & (z > 0)
+        pix = np.stack([uu[ok], vv[ok], np.ones(ok.sum())], 1).astype(np.float64)
+        Pc = pix @ np.linalg.inv(v.K).T * z[ok][:, None]
+        T = v.cam_from_world
+        chunks.append((Pc - T[:3, 3]) @ T[:3, :3])  # world = R^T (P - t)
+    if not chunks:
+        return None, [None] * len(scene.views)
+    pts = np.concatenate(chunks)
+    ids = []
+    for v in scene.views:
+        T = v.cam_from_world
+        Xc = pts @ T[:3, :3].T + T[:3, 3]
+        z = Xc[:, 2]
+        front = z > 1e-9
+        q = Xc @ np.asarray(v.K, np.float64).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.rint(q[:, 0] / q[:, 2])
+            r = np.rint(q[:, 1] / q[:, 2])
+        ok = front & (u >= 0) & (u < v.width) & (r >= 0) & (r < v.height)
+        d = v.depth
+        if d is not None:
+            sel = np.flatnonzero(ok)
+            dz = np.asarray(d, np.float64)[r[sel].astype(int), u[sel].astype(int)]
+            good = np.isfinite(dz) & (dz > 0) & (np.abs(dz - z[sel]) <= rel_tol * z[sel])
+            ok[sel[~good]] = False
+        ids.append(np.flatnonzero(ok))
+    return pts, ids
+
+
+class OutputWorkspace:
+    """Writer of the output workspace (layout in the module docstring).
+
+    Args:
+        root: the workspace folder (created).
+        overwrite: rewrite views that are already done (default: keep them, for resume).
+        depth_scale: depth scale of the PNG copies in ``maps/`` (metres = value / depth_scale).
+    """
+
+    def __init__(self, root: str | Path, *, overwrite: bool = False, depth_scale: float = 1000.0) -> None:
+        self.root = Path(root)
+        self.overwrite = bool(overwrite)
+        self.depth_scale = float(depth_scale)
+        if self.root.exists() and not self.root.is_dir():
+            raise IdnError("output workspace exists and is not a folder", self.root)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    # --------------------------------------------------------------------------- paths
+    def depth_path(self, name: str) -> Path:
+        return self.root / "stereo" / "depth_maps" / f"{name}.geometric.bin"
+
+    def normal_path(self, name: str) -> Path:
+        return self.root / "stereo" / "normal_maps" / f"{name}.geometric.bin"
+
+    def confidence_path(self, name: str) -> Path:
+        return self.root / "stereo" / "confidence_maps" / f"{name}.bin"
+
+    def preview_path(self, name: str, what: str | None = None) -> Path:
+        return self.root / "previews" / (f"{name}.png" if what is None else f"{name}.{what}.png")
+
+    def map_path(self, name: str, kind: str, fmt: str) -> Path:
+        return self.root / "maps" / f"{name}.{kind}{_KIND_SUFFIX[fmt]}"
+
+    # --------------------------------------------------------------------------- scene
+    def init_from_scene(self, scene: Scene) -> None:
+        """Write ``images/`` (once per image), ``sparse/`` (PINHOLE) and the stereo config files.
+
+        Images are copied byte for byte from ``View.image_path`` when that file has the same
+        format and decodes to exactly ``View.image``, else encoded from ``View.image`` (PNG
+        lossless, JPEG quality 95).
+        """
+        if not scene.views:
+            raise IdnError("the scene has no views to write", self.root)
+        for v in scene.views:
+            dst = self.root / "images" / v.name
+            if dst.is_file() and not self.overwrite:
+                continue
+            self._write_image(dst, v)
+        self._write_sparse(scene)
+        names = [v.name for v in scene.views]
+        write_text_atomic(self.root / "stereo" / "patch-match.cfg", "".join(f"{n}\n__auto__, 20\n" for n in names))
+        write_text_atomic(self.root / "stereo" / "fusion.cfg", "".join(f"{n}\n" for n in names))
+        for sub in ("depth_maps", "normal_maps", "confidence_maps"):
+            (self.root / "stereo" / sub).mkdir(parents=True, exist_ok=True)
+
+    @staticmethod
+    def _write_image(dst: Path, v) -> None:
+        src = v.image_path
+        if src is not None and Path(src).is_file() and Path(src).suffix.lower() == dst.suffix.lower():
+            im = cv2.imread(str(src), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION)
+            if im is not None and np.array_equal(im[..., ::-1], v.image):  # same pixels: copy the bytes
+                write_bytes_atomic(dst, Path(src).read_bytes())
+                return
+        ext = dst.suffix.lower() if dst.suffix.lower() in (".png", ".jpg", ".jpeg") else ".png"
+        params = [cv2.IMWRITE_JPEG_QUALITY, 95] if ext in (".jpg", ".jpeg") else []
+        ok, buf = cv2.imencode(ext, np.ascontiguousarray(np.asarray(v.image, np.uint8)[..., ::-1]), params)
+        if not ok:
+            raise IdnError("image encoding failed", dst)
+        write_bytes_atomic(dst, buf.tobytes())
+
+    def _write_sparse(self, scene: Scene) -> None:
+        import pycolmap
+
+        points, point_ids = scene.points, [v.point_ids for v in scene.views]
+        errs = scene.point_errors
+        if points is None or len(points) == 0:
+            # COLMAP fusion needs shared points to find neighbours: make some from the depth
+            points, point_ids = points_from_depth(scene)
+            errs = None
+        rec = pycolmap.Reconstruction()
+        cam_ids: dict[tuple, int] = {}
+        obs: list[np.ndarray] = []  # rows (image_id, point2D_idx, point index)
+        for iid, (v, vids) in enumerate(zip(scene.views, point_ids), start=1):
+            K = np.asarray(v.K, dtype=np.float64)
+            key = (v.width, v.height, K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+            if key not in cam_ids:
+                cid = len(cam_ids) + 1
+                cam_ids[key] = cid
+                cam = pycolmap.Camera(camera_id=cid, model="PINHOLE", width=v.width, height=v.height,
+                                      params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+                if hasattr(rec, "add_camera_with_trivial_rig"):  # pycolmap >= 3.12 (rigs and frames)
+                    rec.add_camera_with_trivial_rig(cam)
+                else:
+                    rec.add_camera(cam)
+            kp = np.zeros((0, 2))
+            ids = np.zeros(0, np.int64)
+            if points is not None and vids is not None and len(vids):
+                ids = np.asarray(vids, np.int64)
+                Xc = points[ids] @ v.cam_from_world[:3, :3].T + v.cam_from_world[:3, 3]
+                front = Xc[:, 2] > 1e-9
+                ids, Xc = ids[front], Xc[front]
+                q = Xc @ K.T
+                kp = q[:, :2] / q[:, 2:3] + 0.5  # COLMAP keypoints put pixel centres at +0.5
+                inside = (kp[:, 0] >= 0) & (kp[:, 0] <= v.width) & (kp[:, 1] >= 0) & (kp[:, 1] <= v.height)
+                ids, kp = ids[inside], kp[inside]
+            im = pycolmap.Image(name=v.name, keypoints=kp, camera_id=cam_ids[key], image_id=iid)
+            pose = pycolmap.Rigid3d(np.asarray(v.cam_from_world, np.float64)[:3, :4])
+            if hasattr(rec, "add_image_with_trivial_frame"):
+                rec.add_image_with_trivial_frame(im, pose)
+            else:  # pycolmap < 3.12
+                im.cam_from_world = pose
+                rec.add_image(im)
+                rec.register_image(iid)
+            obs.append(np.stack([np.full(len(ids), iid), np.arange(len(ids)), ids], 1).astype(np.int64))
+        arr = np.concatenate(obs) if obs else np.zeros((0, 3), np.int64)
+        if len(arr):
+            order = np.argsort(arr[:, 2], kind="stable")
+            arr = arr[order]
+            starts = np.flatnonzero(np.r_[True, arr[1:, 2] != arr[:-1, 2]])
+            ends = np.r_[starts[1:], len(arr)]
+            for s, e in zip(starts, ends):
+                p = int(arr[s, 2])
+                track = pycolmap.Track()
+                for iid, k, _ in arr[s:e]:
+                    track.add_element(int(iid), int(k))
+                pid = rec.add_point3D(np.asarray(points[p], np.float64), track)
+                if errs is not None and np.isfinite(errs[p]):
+                    rec.points3D[pid].error = float(errs[p])
+        # write into a temporary folder beside sparse/, then rename file by file
+        sparse = self.root / "sparse"
+        sparse.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=".sparse.", dir=self.root))
+        try:
+            rec.write(str(tmp))
+            for f in tmp.iterdir():
+                os.replace(f, sparse / f.name)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    def add_points_from_maps(self) -> int:
+        """Rebuild ``sparse/`` with points made from the refined depth maps written so far.
+
+        For Scenes without SfM points (posed folders): COLMAP's fusion needs shared sparse points
+        to choose neighbours. Views without a refined map yet are kept, without points.
+
+        Returns:
+            The number of points written.
+        """
+        import pycolmap
+
+        done = read_output_workspace(self.root)
+        everything = _model_views(self.root, None, require_points=False)[0]
+        by_name = {v.name: v for v in done.views}
+        views = [by_name.get(v.name, v) for v in everything.views]
+        for v in views:
+            if v.name not in by_name:
+                v.depth = None
+        self._write_sparse(Scene(views=views, root=self.root))
+        return pycolmap.Reconstruction(str(self.root / "sparse")).num_points3D()
+
+    # --------------------------------------------------------------------------- views
+    def is_done(self, name: str) -> bool:
+        """True when all maps of the view and its preview strip (written last) exist."""
+        return all(p.is_file() for p in (self.depth_path(name), self.normal_path(name),
+                                         self.confidence_path(name), self.preview_path(name)))
+
+    def write_view(self, name: str, depth: np.ndarray, normal: np.ndarray, confidence: np.ndarray, *,
+                   formats: Sequence[str] = ("png",), input_depth: np.ndarray | None = None,
+                   image: np.ndarray | None = None) -> dict:
+        """Write one view's refined maps, extras and previews, each file atomically.
+
+        Args:
+            name: the view name (an image name in ``images/``).
+            depth: ``(H, W)`` float32 camera z (0 = missing; NaN/negative are written as 0).
+            normal: ``(H, W, 3)`` unit normals, camera frame, facing the camera.
+            confidence: ``(H, W)`` in [0, 1].
+            formats: extra copies in ``maps/``: any of ``"png"``, ``"exr"``, ``"npy"``, ``"pfm"``.
+            input_depth: the input depth for the preview strip (same colour range as ``depth``).
+            image: ``(H, W, 3)`` uint8 RGB for the strip (default: read ``images/NAME`` if any).
+        Returns:
+            ``{"depth", "normal", "confidence", "preview", "preview_depth", "preview_normal",
+            "preview_confidence", "<kind>_<fmt>"...: Path}``. When the view is done and
+            ``overwrite`` is False nothing is written and the existing core paths are returned.
+        """
+        paths = {"depth": self.depth_path(name), "normal": self.normal_path(name),
+                 "confidence": self.confidence_path(name), "preview": self.preview_path(name)}
+        if not self.overwrite and self.is_done(name):
+            return paths
+        bad = [f for f in formats if f not in MAP_FORMATS]
+        if bad:
+            raise ValueError(f"unknown map formats {bad}; use {MAP_FORMATS}")
+        d = clean(depth, "depth")
+        n = clean(normal, "normal")
+        c = clean(confidence, "confidence")
+        if d.ndim != 2 or n.shape != d.shape + (3,) or c.shape != d.shape:
+            raise ValueError(f"maps must be (H,W), (H,W,3), (H,W); got {d.shape}, {n.shape}, {c.shape}")
+        if image is None:
+            ipath = self.root / "images" / name
+            im = cv2.imread(str(ipath), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if ipath.is_file() else None
+            image = None if im is None or im.shape[:2] != d.shape else im[..., ::-1]
+        # extras first, the COLMAP maps next, the preview strip last: it marks the view done
+        if formats:
+            self._write_format_note()
+        for fmt in formats:
+            for kind, arr in (("depth", d), ("normal", n), ("confidence", c)):
+                p = self.map_path(name, kind, fmt)
+                save_map(p, arr, kind=kind, depth_scale=self.depth_scale)
+                paths[f"{kind}_{fmt}"] = p
+        rng = depth_range(d) or depth_range(input_depth) or (0.0, 1.0)
+        for what, rgb in (("depth", colorize_depth(d, *rng)), ("normal", colorize_normal(n)),
+                          ("confidence", colorize_confidence(c))):
+            paths[f"preview_{what}"] = save_png(self.preview_path(name, what), rgb)
+        colmap_dense.write_array(paths["depth"], d)
+        colmap_dense.write_array(paths["normal"], n)
+        colmap_dense.write_array(paths["confidence"], c)
+        save_png(paths["preview"], preview_strip(image, input_depth, d, n, c))
+        return paths
+
+    def _write_format_note(self) -> None:
+        note = self.root / "maps" / "format.json"
+        text = json.dumps({"depth_scale": self.depth_scale, "depth_png": "metres = value / depth_scale, 0 = missing",
+                           "confidence_png": "value / 65535", "normal_png": "n = value / 65535 * 2 - 1"}, indent=1)
+        if not note.is_file() or note.read_text() != text:
+            write_text_atomic(note, text)
+
+    def write_summary(self, summary: dict) -> Path:
+        """Write ``summary.json`` atomically (numpy scalars/arrays and Paths are converted)."""
+        return write_text_atomic(self.root / "summary.json",
+                                 json.dumps(summary, indent=1, default=_json_default, sort_keys=True))
+
+
+def read_output_workspace(root: str | Path, images: Sequence[str] | None = None) -> Scene:
+    """Read an output workspace back: views with refined ``depth``, ``normal``, ``confidence``.
+
+    Args:
+        root: a folder written by :class:`OutputWorkspace`.
+        images: names to read (default: every image in the model that has a depth map).
+    Returns:
+        Scene (views sorted by name with image, K, pose, point_ids, maps); ``meta["input"]`` is
+        ``"output"``. A view without a confidence map gets ``confidence`` None.
+    Raises:
+        IdnError: missing/corrupt files, unknown names, maps of the wrong size.
+    """
+    root = Path(root)
+    ws = OutputWorkspace.__new__(OutputWorkspace)  # path helpers only; never creates folders
+    ws.root = root
+    if images is None:
+        from idnrefine.io.colmap import find_model, load_reconstruction
+
+        rec = load_reconstruction(find_model(root))
+        images = sorted(im.name for im in rec.images.values() if ws.depth_path(im.name).is_file())
+        if not images:
+            raise IdnError("no refined depth maps in stereo/depth_maps", root / "stereo" / "depth_maps")
+    scene, _ = _model_views(root, images, require_points=False)
+    scene.meta.update({"input": "output", "map_type": "geometric"})
+    for v in scene.views:
+        hw = v.image.shape[:2]
+        dp = ws.depth_path(v.name)
+        v.depth = clean(colmap_dense.read_array(dp), "depth")
+        check_shape(v.depth, hw, dp, "depth map")
+        v.normal = read_normal_map(ws.normal_path(v.name), v.K, hw)
+        cp = ws.confidence_path(v.name)
+        if cp.is_file():
+            v.confidence = clean(colmap_dense.read_array(cp), "confidence")
+            check_shape(v.confidence, hw, cp, "confidence map")
+        v.meta.update({"input": "output", "map_type": "geometric"})
+    return scene

@@ -1,0 +1,251 @@
+"""``solve()``: the confidence-based iterative depth-normal solver, coarse to fine.
+
+Choices this implementation makes where docs/solver.md leaves them open (also in docs/solver.md):
+
+* **Negligible weights.** The colour term of the affinity is capped (``affinity.MAX_COLOR_EXPONENT``)
+  and confidences below ``CONF_EPS`` count as 0, so no weight product is ever a float32 denormal.
+* **Evolving confidence.** After each D-step a pixel's depth confidence is raised to
+  ``γ · support`` when that is higher, ``support = Σ_j c_d,j w_ij / Σ_j w_ij`` over the neighbours
+  whose planes reached it (the normalised weight that supported it); after each N-step the normal
+  confidence likewise with ``min(c_d,i, Σ_j c_d,j w_ij / Σ_j w_ij)``. ``γ = decay < 1`` makes filled confidence fall off with
+  the number of hops from a measurement, so the output confidence means something.
+* **Anchor.** ``anchor="current"`` (default, as the reference code): the data term pulls towards
+  the current estimate with the current (evolved) confidence. ``anchor="initial"`` (the paper's
+  energy): it pulls towards the level's initial estimate with its initial confidence.
+* **Densification.** A pyramid (``solver.pyramid``): each level is solved with ``iterations``
+  iterations; its result is the prior of the next finer level for every pixel whose own
+  confidence is below ``prior_weight`` × the prior's confidence.
+* **Output confidence** is the final evolved depth confidence: the input confidence where the
+  input was trusted, else the decayed support of the measurements that filled the pixel.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+
+from idnrefine.geometry import default_normal, norm3, normals_from_depth, rays, valid_depth
+from idnrefine.solver.affinity import MAX_COLOR_EXPONENT, bilateral_affinity
+from idnrefine.solver.pyramid import downsample, upsample_prior, want_coarser
+from idnrefine.solver.steps import d_step, n_step
+
+Tensor = torch.Tensor
+
+#: confidences below this count as "no data" (keeps weight products out of float32 denormals)
+CONF_EPS = 1e-6
+
+
+@dataclass
+class SolveResult:
+    """What :func:`solve` returns (torch tensors, or numpy arrays for numpy input).
+
+    Attributes:
+        depth: ``(B, 1, H, W)``; 0 only where nothing could be filled.
+        normal: ``(B, 3, H, W)`` unit, camera frame, facing the camera.
+        confidence: ``(B, 1, H, W)`` depth confidence of the result in [0, 1].
+        confidence_normal: ``(B, 1, H, W)`` normal confidence in [0, 1].
+        levels: number of pyramid levels used.
+    """
+
+    depth: Any
+    normal: Any
+    confidence: Any
+    confidence_normal: Any
+    levels: int = 1
+
+
+def _clean(depth: Tensor, normal: Tensor | None, conf_d: Tensor, conf_n: Tensor | None
+           ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
+    """Missing depth (0, negative, non-finite) and non-finite maps become "no data", conf 0."""
+    valid = valid_depth(depth)
+    depth = torch.where(valid, depth, torch.zeros_like(depth))
+
+    def conf(c: Tensor, extra: Tensor) -> Tensor:
+        c = torch.where(torch.isfinite(c), c, torch.zeros_like(c)).clamp(0, 1)
+        c = torch.where(extra & (c >= CONF_EPS), c, torch.zeros_like(c))
+        return c
+
+    conf_d = conf(conf_d, valid)
+    if normal is not None:
+        nvalid = torch.isfinite(normal).all(1, keepdim=True) & (norm3(torch.nan_to_num(normal)) > 0.5)
+        normal = torch.where(nvalid, torch.nan_to_num(normal), default_normal(depth))
+        normal = normal / norm3(normal)
+        if conf_n is not None:
+            conf_n = conf(conf_n, valid & nvalid)
+        else:
+            conf_n = torch.where(nvalid, conf_d, torch.zeros_like(conf_d))
+    return depth, normal, conf_d, conf_n
+
+
+def _evolve(conf: Tensor, support: Tensor, has_depth: Tensor) -> Tensor:
+    """``max(conf, support)`` where a pixel was supported, at least ``CONF_EPS``.
+
+    The floor keeps a pixel filled only from across an edge (support ~e^-20) alive as a weak
+    source instead of flushing it to "no data", while no product of weights falls into denormals.
+    """
+    raised = torch.maximum(conf, support.clamp(min=CONF_EPS))
+    return torch.where(has_depth & (support > 0), raised, torch.where(has_depth, conf, torch.zeros_like(conf)))
+
+
+def _solve_level(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
+                 iterations: int, offsets: Sequence[int], alpha: float, sigma_spatial: float,
+                 sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None
+                 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``."""
+    if affinity is None:
+        affinity = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
+    r = rays(K, *depth.shape[-2:])
+    d0, n0, cd0, cn0 = depth, normal, conf_d, conf_n
+    for _ in range(iterations):
+        ad, ac = (depth, conf_d) if anchor == "current" else (d0, cd0)
+        depth, sup_d = d_step(depth, normal, conf_d, conf_n, ad, ac, r, K, affinity, offsets, alpha)
+        conf_d = _evolve(conf_d, decay * sup_d, depth > 0)
+        an, anc = (normal, conf_n) if anchor == "current" else (n0, cn0)
+        normal, sup_n = n_step(depth, normal, conf_d, an, anc, r, K, affinity, offsets, alpha)
+        conf_n = _evolve(conf_n, decay * sup_n, depth > 0)
+    return depth, normal, conf_d, conf_n
+
+
+def _initial_normals(depth: Tensor, conf_d: Tensor, image: Tensor, K: Tensor, offsets: Sequence[int],
+                     sigma_spatial: float, sigma_color: float) -> tuple[Tensor, Tensor, Tensor]:
+    aff = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
+    n, support = normals_from_depth(depth, K, weight=conf_d, offsets=offsets, affinity=aff)
+    return n, conf_d * support, aff
+
+
+def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, conf_depth: Tensor,
+                conf_normal: Tensor | None = None, *, iterations: int = 10,
+                offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
+                sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
+                decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1) -> SolveResult:
+    """The solver on batched torch tensors; see :func:`idnrefine.solver.solve`."""
+    if anchor not in ("current", "initial"):
+        raise ValueError(f"anchor must be 'current' or 'initial', got {anchor!r}")
+    if depth.dim() != 4 or depth.shape[1] != 1:
+        raise ValueError(f"depth must be (B,1,H,W), got {tuple(depth.shape)}")
+    b, _, h, w = depth.shape
+    dtype = depth.dtype if depth.is_floating_point() else torch.float32
+    depth = depth.to(dtype)
+    image = image.to(device=depth.device, dtype=dtype)
+    K = K.to(device=depth.device, dtype=dtype)
+    if image.shape[0] != b or image.shape[-2:] != (h, w):
+        raise ValueError(f"image {tuple(image.shape)} does not match depth {tuple(depth.shape)}")
+    if K.shape != (b, 3, 3):
+        raise ValueError(f"K must be ({b},3,3), got {tuple(K.shape)}")
+    estimate = normal is None
+    depth, normal, conf_d, conf_n = _clean(depth, None if estimate else normal.to(dtype), conf_depth.to(dtype),
+                                           None if conf_normal is None else conf_normal.to(dtype))
+    kw = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
+              anchor=anchor, decay=decay)
+
+    # level 0 is the input resolution; estimated normals are re-fitted on every level, where
+    # pooled sparse points are dense enough to fit planes
+    pyramid = []
+    d, n, cd, cn, img, k = depth, normal, conf_d, conf_n, image, K
+    while True:
+        aff = None
+        if estimate:
+            n, cn, aff = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color)
+        pyramid.append((d, n, cd, cn, img, k, aff))
+        hh, ww = d.shape[-2:]
+        if levels is not None:
+            more = len(pyramid) < max(1, int(levels)) and max(hh, ww) > 1
+        else:
+            # "measured" is relative to the best confidence, so that poorly trusted input
+            # (e.g. 95 % noise at confidence 0.05) is pooled until the trusted part is dense
+            strong = (cd > 0) & (cd >= 0.5 * cd.amax(dim=(1, 2, 3), keepdim=True))
+            more = want_coarser(strong, reach * max(int(o) for o in offsets))
+        if not more:
+            break
+        d, n, cd, cn, img, k = downsample(d, n, cd, cn, img, k)
+    n_levels = len(pyramid)
+
+    prior = None
+    for lvl in reversed(range(n_levels)):
+        d, n, cd, cn, img, k, aff = pyramid[lvl]
+        if prior is not None:
+            pd, pn, pcd, pcn, pimg, pk = prior
+            ud, un, ucd, ucn = upsample_prior(pd, pn, pcd, pcn, pimg, pk, img, k, sigma_color, MAX_COLOR_EXPONENT)
+            ucd, ucn = prior_weight * ucd, prior_weight * ucn
+            # depth and normal priors are taken separately: an isolated sparse point keeps its
+            # measured depth but takes the coarse plane's normal, which it could not fit itself
+            take = (ud > 0) & ((ucd > cd) | (d <= 0))
+            d = torch.where(take, ud, d)
+            cd = torch.where(take, ucd, cd)
+            take_n = (ud > 0) & ((ucn > cn) | (d <= 0))
+            n = torch.where(take_n, un, n)
+            cn = torch.where(take_n, ucn, cn)
+        d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, affinity=aff, **kw)
+        prior = (d, n, cd, cn, img, k)
+
+    d, n, cd, cn, _, _ = prior
+    filled = d > 0
+    return SolveResult(depth=torch.where(filled, d, torch.zeros_like(d)), normal=n,
+                       confidence=torch.where(filled, cd, torch.zeros_like(cd)).clamp(0, 1),
+                       confidence_normal=torch.where(filled, cn, torch.zeros_like(cn)).clamp(0, 1),
+                       levels=n_levels)
+
+
+def _to_tensor(x: Any, device, dtype, kind: str) -> Tensor:
+    t = torch.as_tensor(np.asarray(x), device=device)
+    t = t.to(dtype)
+    if kind == "map1":  # (H,W) -> (1,1,H,W)
+        return t[None, None]
+    if kind == "map3":  # (H,W,3) -> (1,3,H,W)
+        return t.permute(2, 0, 1)[None]
+    return t[None]  # K (3,3) -> (1,3,3)
+
+
+def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: int = 10,
+          offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
+          sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
+          decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1, device=None) -> SolveResult:
+    """Refine depth and normals with the confidence-based iterative solver.
+
+    Args:
+        depth: ``(B, 1, H, W)`` tensor (or ``(H, W)`` numpy); 0 / non-finite / negative = missing.
+        normal: ``(B, 3, H, W)`` (or ``(H, W, 3)``) unit camera-frame normals facing the camera, or
+            None to estimate them from the depth by local plane fitting.
+        image: ``(B, 3, H, W)`` (or ``(H, W, 3)``) RGB in [0, 255]: the guide of the affinity.
+        K: ``(B, 3, 3)`` (or ``(3, 3)``) pinhole intrinsics.
+        conf_depth: ``(B, 1, H, W)`` (or ``(H, W)``) depth confidence in [0, 1].
+        conf_normal: normal confidence like ``conf_depth``; None: the depth confidence where a
+            normal is given, or the plane-fit support where normals are estimated.
+        iterations: D-step/N-step pairs per pyramid level.
+        offsets: checkerboard offsets (each up, down, left, right).
+        alpha: weight of the data terms. In the D-step it weighs a pixel's own depth against the
+            sum of its neighbours' planes (each ``c c w <= 1``); in the N-step it weighs the prior
+            slopes against neighbours whose offsets are measured in pixels, so at ``α = 1`` one
+            fully confident neighbour 1 px away counts as much as the prior.
+        sigma_spatial, sigma_color: affinity ``exp(-|Δx|/σ_s - min(|ΔI|²/σ_c, 20))``.
+        levels: pyramid levels; None halves until half the pixels carry data and every hole is
+            within ``reach`` x the largest offset of data (``pyramid.want_coarser``).
+            ``levels=1`` is the paper's single-scale solver.
+        anchor: ``"current"`` or ``"initial"`` (what the data term pulls towards; module doc).
+        decay: factor on propagated confidence per step (module doc).
+        prior_weight: confidence factor of the coarser level's solution used as prior.
+        device: for numpy input, the torch device to compute on (default CPU).
+    Returns:
+        :class:`SolveResult`; numpy arrays ``(H, W)``, ``(H, W, 3)`` for numpy input.
+    """
+    kw = dict(iterations=iterations, offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial,
+              sigma_color=sigma_color, levels=levels, anchor=anchor, decay=decay,
+              prior_weight=prior_weight, reach=reach)
+    if isinstance(depth, torch.Tensor):
+        return solve_torch(depth, normal, image, K, conf_depth, conf_normal, **kw)
+    dev = torch.device(device or "cpu")
+    dtype = torch.float64 if np.asarray(depth).dtype == np.float64 else torch.float32
+    res = solve_torch(
+        _to_tensor(depth, dev, dtype, "map1"),
+        None if normal is None else _to_tensor(normal, dev, dtype, "map3"),
+        _to_tensor(image, dev, dtype, "map3"),
+        _to_tensor(K, dev, dtype, "K"),
+        _to_tensor(conf_depth, dev, dtype, "map1"),
+        None if conf_normal is None else _to_tensor(conf_normal, dev, dtype, "map1"),
+        **kw)
+    return SolveResult(depth=res.depth[0, 0].cpu().numpy(), normal=res.normal[0].permute(1, 2, 0).cpu().numpy(),
+                       confidence=res.confidence[0, 0].cpu().numpy(),
+                       confidence_normal=res.confidence_normal[0, 0].cpu().numpy(), levels=res.levels)
