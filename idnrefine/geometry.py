@@ -14,7 +14,7 @@ All functions are pure torch, batched, differentiable, and run on any device and
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import torch
 import torch.nn.functional as F
@@ -294,13 +294,61 @@ def valid_depth(depth: Tensor) -> Tensor:
     return torch.isfinite(depth) & (depth > 0)
 
 
+class PlaneSums(NamedTuple):
+    """Weighted sums of a local plane fit, each ``(B, 1, H, W)`` (see :func:`plane_fit_sums`)."""
+
+    s11: Tensor
+    s12: Tensor
+    s22: Tensor
+    t1: Tensor
+    t2: Tensor
+    szz: Tensor
+    weight: Tensor
+    total: Tensor
+
+
+def plane_fit_sums(depth: Tensor, ray: Tensor, K: Tensor, weight: Tensor, offsets: Sequence[int],
+                   affinity: Tensor | None = None) -> PlaneSums:
+    """The sums behind the N-step's plane fit (docs/solver.md), over the checkerboard.
+
+    Offsets are measured in units of the pixel footprint at ``i`` (``Δ · f / d_i``), so the fit
+    does not depend on the depth scale: ``s11 = Σ w Δp²``, ``s12 = Σ w Δp Δq``, ``s22 = Σ w Δq²``,
+    ``t1 = Σ w Δp Δz``, ``t2 = Σ w Δq Δz``, ``szz = Σ w Δz²``, ``weight = Σ w``, with
+    ``w = weight_j · affinity_ij``, and ``total = Σ affinity_ij`` over the neighbours that exist.
+
+    Args:
+        depth: ``(B, 1, H, W)``, 0 where missing; ray ``(B, 3, H, W)``; K ``(B, 3, 3)``;
+        weight: ``(B, 1, H, W)`` per-pixel weights (0 where depth is missing).
+        affinity: ``(B, N, H, W)`` in the order of :func:`neighbour_offsets`, or None for 1.
+    """
+    valid = depth > 0
+    P = depth * ray
+    scale = focal(K) / torch.where(valid, depth, torch.ones_like(depth))
+    zero = torch.zeros_like(depth)
+    s11, s12, s22, t1, t2, szz, sw, total = (zero,) * 8
+    ones = torch.ones_like(depth)
+    for k, (dy, dx) in enumerate(neighbour_offsets(offsets)):
+        aff = shift(ones, dy, dx) if affinity is None else affinity[:, k:k + 1]
+        w = shift(weight, dy, dx) * aff
+        D = (shift(P, dy, dx) - P) * scale
+        dp, dq, dz = D[:, 0:1], D[:, 1:2], D[:, 2:3]
+        s11 = s11 + w * dp * dp
+        s12 = s12 + w * dp * dq
+        s22 = s22 + w * dq * dq
+        t1 = t1 + w * dp * dz
+        t2 = t2 + w * dq * dz
+        szz = szz + w * dz * dz
+        sw = sw + w
+        total = total + aff
+    return PlaneSums(s11, s12, s22, t1, t2, szz, sw, total)
+
+
 def normals_from_depth(depth: Tensor, K: Tensor, weight: Tensor | None = None,
                        offsets: Sequence[int] = (1, 2, 3), affinity: Tensor | None = None
                        ) -> tuple[Tensor, Tensor]:
     """Normals by weighted local plane fitting on valid neighbours.
 
-    This is the N-step of ``docs/solver.md`` without the data term: offsets are measured in units
-    of the pixel footprint (``Δ · f / d_i``) so the fit does not depend on the depth scale.
+    This is the N-step of ``docs/solver.md`` without the data term (:func:`plane_fit_sums`).
 
     Args:
         depth: ``(B, 1, H, W)``; 0 / non-finite is missing.
@@ -318,29 +366,11 @@ def normals_from_depth(depth: Tensor, K: Tensor, weight: Tensor | None = None,
     d = torch.where(valid, depth, torch.zeros_like(depth))
     w_i = valid.to(depth.dtype) if weight is None else torch.where(valid, weight, torch.zeros_like(weight))
     r = rays(K, *depth.shape[-2:])
-    P = d * r
-    f = focal(K)
-    scale = f / torch.where(valid, d, torch.ones_like(d))
-    zero = torch.zeros_like(d)
-    a11, a12, a22, b1, b2, szz, got, tot = zero, zero, zero, zero, zero, zero, zero, zero
-    for k, (dy, dx) in enumerate(neighbour_offsets(offsets)):
-        wj = shift(w_i, dy, dx)
-        aff = 1.0 if affinity is None else affinity[:, k:k + 1]
-        exists = shift(torch.ones_like(d), dy, dx)
-        wk = wj * aff
-        D = (shift(P, dy, dx) - P) * scale
-        dp, dq, dz = D[:, 0:1], D[:, 1:2], D[:, 2:3]
-        a11 = a11 + wk * dp * dp
-        a12 = a12 + wk * dp * dq
-        a22 = a22 + wk * dq * dq
-        b1 = b1 + wk * dp * dz
-        b2 = b2 + wk * dq * dz
-        szz = szz + wk * dz * dz
-        got = got + wk
-        tot = tot + exists * aff
-    n, ok = solve_slopes(a11, a12, a22, b1, b2, default_normal(depth), ray=r)
-    share = got / torch.where(tot > 0, tot, torch.ones_like(tot))
-    support = torch.where(ok & valid, share * plane_fit_quality(n, a11, a12, a22, b1, b2, szz), zero)
+    S = plane_fit_sums(d, r, K, w_i, offsets, affinity)
+    n, ok = solve_slopes(S.s11, S.s12, S.s22, S.t1, S.t2, default_normal(depth), ray=r)
+    share = S.weight / torch.where(S.total > 0, S.total, torch.ones_like(S.total))
+    quality = plane_fit_quality(n, S.s11, S.s12, S.s22, S.t1, S.t2, S.szz)
+    support = torch.where(ok & valid, share * quality, torch.zeros_like(d))
     return n, support.clamp(0, 1)
 
 

@@ -31,17 +31,9 @@ Progress = Callable[[str, int, int], None]
 #: solver settings of the pipeline, measured on the demo scene (``tests/test_cli_demo.py``):
 #: ``anchor="initial"`` (the paper's energy): the "current" anchor lets noisy normals drag grazing
 #: surfaces away step by step (Abs Rel on well-measured pixels 0.0032 -> 0.0083; "initial": 0.0024).
-#: ``reach=1``: one more pyramid level for big holes; with the solver's default (2) the 40 px hole
-#: on the demo's white wall filled with wrong planes (Abs Rel there 0.33; with 1: 0.004-0.09).
-#: Keys the installed solver does not know are left out.
-SOLVER_DEFAULTS: dict = {"anchor": "initial", "reach": 1}
-
-
-def _solver_defaults(solve) -> dict:
-    import inspect
-
-    params = inspect.signature(solve).parameters
-    return {k: v for k, v in SOLVER_DEFAULTS.items() if k in params}
+#: (``reach=1``, one more pyramid level for big holes, was measured here first and is now the
+#: solver's own default: with 2 the 40 px hole on the demo's white wall filled with wrong planes.)
+SOLVER_DEFAULTS: dict = {"anchor": "initial"}
 
 
 @dataclass
@@ -129,7 +121,7 @@ def refine_view(view: View, sources: Sequence[View], *, device: str | torch.devi
     img = to_tensor(view.image, dev)
     K = to_tensor(view.K, dev)
     t1 = time.perf_counter()
-    kwargs = {**_solver_defaults(solve), **(solver_kwargs or {})}
+    kwargs = {**SOLVER_DEFAULTS, **(solver_kwargs or {})}
     res = solve(d, n, img, K, conf.depth, conf.normal, iterations=iterations, **kwargs)
     if dev.type == "cuda":
         torch.cuda.synchronize()

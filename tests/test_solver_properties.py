@@ -8,7 +8,7 @@ import torch
 
 from idnrefine.geometry import neighbour_offsets, shift
 from idnrefine.solver import bilateral_affinity, solve
-from planes import four_planes, intrinsics, plane_maps
+from idnrefine.demo.planes import four_planes, intrinsics, plane_maps
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:

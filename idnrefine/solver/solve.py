@@ -90,11 +90,45 @@ def _evolve(conf: Tensor, support: Tensor, has_depth: Tensor) -> Tensor:
     return torch.where(has_depth & (support > 0), raised, torch.where(has_depth, conf, torch.zeros_like(conf)))
 
 
+BACKENDS = ("auto", "torch", "numba", "triton")
+
+
+def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
+    """``auto``: the differentiable torch path when a gradient is wanted (grad mode on and an input
+    requires grad), else the fused kernels: numba on CPU, Triton on CUDA (``solver.fast``)."""
+    from idnrefine.solver import fast, fast_triton
+
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    ts = [t for t in tensors if t is not None]
+    if backend != "auto":
+        return backend
+    if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
+        return "torch"
+    dev = ts[0].device if ts else torch.device("cpu")
+    if dev.type == "cpu" and fast.numba_available():
+        return "numba"
+    if dev.type == "cuda" and fast_triton.available():
+        return "triton"
+    return "torch"
+
+
 def _solve_level(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
                  iterations: int, offsets: Sequence[int], alpha: float, sigma_spatial: float,
-                 sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None
-                 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``."""
+                 sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None,
+                 backend: str = "torch") -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``.
+
+    ``backend`` ``numba`` / ``triton`` run the fused kernels of ``solver.fast`` (same results, no
+    gradient); ``torch`` is the differentiable reference below.
+    """
+    if backend in ("numba", "triton"):
+        from idnrefine.solver import fast, fast_triton
+
+        run = fast.solve_level_numba if backend == "numba" else fast_triton.solve_level_triton
+        return run(depth, normal, conf_d, conf_n, image, K, iterations=iterations, offsets=offsets, alpha=alpha,
+                   sigma_spatial=sigma_spatial, sigma_color=sigma_color, anchor=anchor, decay=decay,
+                   affinity=affinity)
     if affinity is None:
         affinity = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
     r = rays(K, *depth.shape[-2:])
@@ -120,10 +154,12 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
                 conf_normal: Tensor | None = None, *, iterations: int = 10,
                 offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
                 sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
-                decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1) -> SolveResult:
+                decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1, backend: str = "auto"
+                ) -> SolveResult:
     """The solver on batched torch tensors; see :func:`idnrefine.solver.solve`."""
     if anchor not in ("current", "initial"):
         raise ValueError(f"anchor must be 'current' or 'initial', got {anchor!r}")
+    backend = resolve_backend(backend, depth, normal, image, K, conf_depth, conf_normal)
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be (B,1,H,W), got {tuple(depth.shape)}")
     b, _, h, w = depth.shape
@@ -139,7 +175,7 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
     depth, normal, conf_d, conf_n = _clean(depth, None if estimate else normal.to(dtype), conf_depth.to(dtype),
                                            None if conf_normal is None else conf_normal.to(dtype))
     kw = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
-              anchor=anchor, decay=decay)
+              anchor=anchor, decay=decay, backend=backend)
 
     # level 0 is the input resolution; estimated normals are re-fitted on every level, where
     # pooled sparse points are dense enough to fit planes
@@ -202,7 +238,8 @@ def _to_tensor(x: Any, device, dtype, kind: str) -> Tensor:
 def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: int = 10,
           offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
           sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
-          decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1, device=None) -> SolveResult:
+          decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1, device=None,
+          backend: str = "auto") -> SolveResult:
     """Refine depth and normals with the confidence-based iterative solver.
 
     Args:
@@ -228,12 +265,15 @@ def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: 
         decay: factor on propagated confidence per step (module doc).
         prior_weight: confidence factor of the coarser level's solution used as prior.
         device: for numpy input, the torch device to compute on (default CPU).
+        backend: ``auto`` (default: the fused kernels of ``solver.fast`` when no gradient is
+            needed, numba on CPU / Triton on CUDA; else torch), ``torch`` (differentiable
+            reference), ``numba`` or ``triton`` (forced).
     Returns:
         :class:`SolveResult`; numpy arrays ``(H, W)``, ``(H, W, 3)`` for numpy input.
     """
     kw = dict(iterations=iterations, offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial,
               sigma_color=sigma_color, levels=levels, anchor=anchor, decay=decay,
-              prior_weight=prior_weight, reach=reach)
+              prior_weight=prior_weight, reach=reach, backend=backend)
     if isinstance(depth, torch.Tensor):
         return solve_torch(depth, normal, image, K, conf_depth, conf_normal, **kw)
     dev = torch.device(device or "cpu")

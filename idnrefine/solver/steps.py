@@ -11,10 +11,10 @@ from typing import Sequence
 import torch
 
 from idnrefine.geometry import (
-    focal,
     norm3,
     neighbour_offsets,
     normal_to_slopes,
+    plane_fit_sums,
     plane_fit_quality,
     ray_step,
     shift,
@@ -127,30 +127,15 @@ def n_step(depth: Tensor, normal: Tensor, conf_d: Tensor, anchor_normal: Tensor,
         (:func:`geometry.plane_fit_quality`).
     """
     valid = depth > 0
-    P = depth * rays
-    scale = focal(K) / torch.where(valid, depth, torch.ones_like(depth))
-    zero = torch.zeros_like(depth)
-    s11, s12, s22, t1, t2, szz, sw, total = zero, zero, zero, zero, zero, zero, zero, zero
-    for k, (dy, dx) in enumerate(neighbour_offsets(offsets)):
-        aff = affinity[:, k:k + 1]
-        w = shift(conf_d, dy, dx) * aff
-        D = (shift(P, dy, dx) - P) * scale
-        dp, dq, dz = D[:, 0:1], D[:, 1:2], D[:, 2:3]
-        s11 = s11 + w * dp * dp
-        s12 = s12 + w * dp * dq
-        s22 = s22 + w * dq * dq
-        t1 = t1 + w * dp * dz
-        t2 = t2 + w * dq * dz
-        szz = szz + w * dz * dz
-        sw = sw + w
-        total = total + aff
+    S = plane_fit_sums(depth, rays, K, conf_d, offsets, affinity)
     a_hat, b_hat = normal_to_slopes(anchor_normal)
     prior = alpha * anchor_conf
+    zero = torch.zeros_like(depth)
     ci = torch.where(valid, conf_d, zero)
-    new, _ = solve_slopes(prior + ci * s11, ci * s12, prior + ci * s22,
-                          prior * a_hat + ci * t1, prior * b_hat + ci * t2, normal, ray=rays)
+    new, _ = solve_slopes(prior + ci * S.s11, ci * S.s12, prior + ci * S.s22,
+                          prior * a_hat + ci * S.t1, prior * b_hat + ci * S.t2, normal, ray=rays)
     new = torch.where(valid, new, normal)
-    mean_j = torch.where(total > 0, sw / torch.where(total > 0, total, torch.ones_like(total)), zero)
+    mean_j = torch.where(S.total > 0, S.weight / torch.where(S.total > 0, S.total, torch.ones_like(S.total)), zero)
     # a fit across a depth edge must not lend its plane to the D-step
-    support = torch.minimum(ci, mean_j) * plane_fit_quality(new, s11, s12, s22, t1, t2, szz)
+    support = torch.minimum(ci, mean_j) * plane_fit_quality(new, S.s11, S.s12, S.s22, S.t1, S.t2, S.szz)
     return new, support.clamp(0, 1)
