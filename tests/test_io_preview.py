@@ -69,3 +69,15 @@ def test_save_png_rgb_order(tmp_path):
     back = cv2.imread(str(tmp_path / "p.png"))
     assert back[0, 0, 2] == 255 and back[0, 0, 0] == 0
     assert [p.name for p in tmp_path.iterdir()] == ["p.png"]
+
+
+def test_sparse_input_depth_is_drawn_as_visible_dots():
+    d = np.zeros((50, 60), np.float32)
+    d[10, 10], d[30, 40] = 2.0, 3.0
+    normal = np.zeros((50, 60, 3), np.float32)
+    normal[..., 2] = -1
+    strip = preview_strip(None, d, np.full((50, 60), 2.5, np.float32), normal, np.ones((50, 60), np.float32))
+    panel = strip[:, 60:120]
+    assert (panel.sum(-1) > 0).sum() == 50  # two 5x5 dots
+    assert (panel[12, 12] == panel[10, 10]).all() and (panel[32, 42] == panel[30, 40]).all()
+    assert not (panel[10, 10] == panel[30, 40]).all()

@@ -87,7 +87,7 @@ def preview_strip(image: np.ndarray | None, input_depth: np.ndarray | None, dept
     rng = depth_range(depth) or depth_range(input_depth) or (0.0, 1.0)
     panels = [
         black if image is None else np.asarray(image, np.uint8),
-        black if input_depth is None else colorize_depth(input_depth, *rng),
+        black if input_depth is None else _visible(colorize_depth(input_depth, *rng), input_depth),
         colorize_depth(depth, *rng),
         colorize_normal(normal),
         colorize_confidence(confidence),
@@ -96,6 +96,24 @@ def preview_strip(image: np.ndarray | None, input_depth: np.ndarray | None, dept
         if p.shape[:2] != (h, w):
             raise ValueError(f"preview panels must all be {w}x{h}, got {p.shape[1]}x{p.shape[0]}")
     return np.concatenate(panels, axis=1)
+
+
+def _visible(panel: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Sparse input (SfM points: ~0.1 % of pixels) is invisible at 1 px: draw points as 5x5 dots."""
+    d = np.nan_to_num(np.asarray(depth, np.float32))
+    valid = d > 0
+    if valid.mean() >= 0.05 or not valid.any():
+        return panel
+    grown = cv2.dilate(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
+    # each dot takes the colour of its nearest point
+    idx = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 3,
+                                          labelType=cv2.DIST_LABEL_PIXEL)[1]
+    ys, xs = np.nonzero(valid)
+    lut = np.zeros((idx.max() + 1, 3), np.uint8)
+    lut[idx[ys, xs]] = panel[ys, xs]
+    out = panel.copy()
+    out[grown] = lut[idx[grown]]
+    return out
 
 
 def save_png(path: str | Path, rgb: np.ndarray) -> Path:
