@@ -1,0 +1,114 @@
+"""Benchmark of ``idnrefine mvs`` on the held-back quarter of hololens-000 against sensor depth.
+
+For each predictor: the paper's depth metrics and completeness of (a) the predictor's initial depth
+and (b) the solver's output fed the hybrid confidence, plus seconds per view on this machine.
+Targets are evenly spaced frames of the LAST QUARTER of the sequence (never trained on); their source
+and consistency views are chosen by the selector among last-quarter frames only.
+
+    python benchmarks/mvs.py [--data ../shared/data/hololens-000] [--frames 15] [--sources 3]
+                             [--weights PATH] [--threads 2]
+
+Prints a markdown table. Metrics: :func:`idnrefine.evaluation.metrics.depth_metrics` (pixel-weighted
+mean over views via ``aggregate``); initial depth is evaluated where the predictor gives depth; the
+"conf >= 0.5" row is the initial depth masked by the predictor's own confidence (for reference).
+Seconds per view: "initial" is the prediction alone (every predicted view, consistency views included),
+"+ solver" adds the hybrid confidence and the solver per target.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from idnrefine.evaluation.metrics import aggregate, depth_metrics  # noqa: E402
+from idnrefine.io.posed import read_posed  # noqa: E402
+from idnrefine.mvs.predictor import PlaneSweepPredictor, load_predictor  # noqa: E402
+from idnrefine.mvs.run import plan_views, predict_view, refine_prediction  # noqa: E402
+
+KEYS = ("abs_rel", "abs_diff", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3", "completeness")
+
+
+def held_back(n: int) -> list[int]:
+    """Indices of the last quarter of a sequence of ``n`` frames."""
+    return list(range(n - n // 4, n))
+
+
+def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
+             cache: Path | None = None) -> tuple[dict, dict, dict, float, float]:
+    plan = plan_views(scene, targets, num_source_views=num_sources, consistency_views=2)
+    by = {v.name: v for v in scene.views}
+    initial, t_pred = {}, []
+    for name in plan.sources:
+        f = None if cache is None else cache / f"{Path(name).stem}.npz"
+        if f is not None and f.is_file():
+            with np.load(f) as z:
+                initial[name] = {k: z[k] for k in z.files if k != "seconds"}
+                t_pred.append(float(z["seconds"]))
+            continue
+        t0 = time.time()
+        initial[name] = predict_view(by[name], [by[n] for n in plan.sources[name]], predictor,
+                                     plan.ranges[name]["range"])
+        t_pred.append(time.time() - t0)
+        if f is not None:
+            f.parent.mkdir(parents=True, exist_ok=True)
+            np.savez(f, seconds=t_pred[-1], **initial[name])
+    rows_a, rows_f, rows_b, t_ref = [], [], [], []
+    for v in targets:
+        t0 = time.time()
+        nbs = [dataclasses.replace(by[n], depth=initial[n]["depth"]) for n in plan.consistency[v.name]]
+        r = refine_prediction(v, initial[v.name], nbs, iterations=iterations)
+        t_ref.append(time.time() - t0)
+        rows_a.append(depth_metrics(initial[v.name]["depth"], v.gt_depth))
+        # for reference: the initial depth where the predictor's own confidence is >= 0.5
+        rows_f.append(depth_metrics(np.where(initial[v.name]["confidence"] >= 0.5, initial[v.name]["depth"], 0),
+                                    v.gt_depth))
+        rows_b.append(depth_metrics(r["depth"], v.gt_depth))
+    return aggregate(rows_a), aggregate(rows_f), aggregate(rows_b), float(np.mean(t_pred)), float(np.mean(t_ref))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "hololens-000"))
+    ap.add_argument("--frames", type=int, default=15)
+    ap.add_argument("--sources", type=int, default=3)
+    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--weights", default=None, help="network checkpoint to compare (default: plane sweep only)")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--no-planesweep", action="store_true", help="only the network of --weights")
+    ap.add_argument("--cache", default=None, help="keep initial predictions here (rerun the solver stage only)")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    full = read_posed(args.data)
+    idx = held_back(len(full.views))
+    scene = dataclasses.replace(full, views=[full.views[i] for i in idx])
+    # evenly spaced targets, away from the quarter's ends so every target has neighbours both sides
+    pick = np.linspace(2, len(scene.views) - 3, args.frames).round().astype(int)
+    targets = [scene.views[i] for i in pick]
+
+    predictors = [] if args.no_planesweep else [("plane sweep (built-in)", PlaneSweepPredictor())]
+    if args.weights:
+        predictors.append((f"network ({Path(args.weights).name})", load_predictor(args.weights)))
+    print(f"hololens-000 held-back frames {scene.views[0].name}..{scene.views[-1].name}: "
+          f"{len(targets)} targets, {args.sources} sources each, {args.threads} CPU threads\n")
+    print("| predictor | stage | " + " | ".join(KEYS) + " | s/view |")
+    print("|" + "---|" * (len(KEYS) + 3))
+    for label, pred in predictors:
+        cache = None if args.cache is None else Path(args.cache) / label.split()[0]
+        a, f, b, tp, tr = evaluate(pred, scene, targets, args.sources, args.iterations, cache)
+        print(f"| {label} | (a) initial | " + " | ".join(f"{a[k]:.3f}" for k in KEYS) + f" | {tp:.1f} |", flush=True)
+        print(f"| {label} | initial, conf >= 0.5 | " + " | ".join(f"{f[k]:.3f}" for k in KEYS) + " | |", flush=True)
+        print(f"| {label} | (b) + solver | " + " | ".join(f"{b[k]:.3f}" for k in KEYS) + f" | {tp + tr:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,158 @@
+"""``idnrefine mvs`` end to end through the CLI, and its errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from idnrefine.cli import main
+from idnrefine.demo.scene import make_demo_scene
+from idnrefine.io.posed import write_idn_folder
+from idnrefine.io.workspace import read_output_workspace
+
+
+@pytest.fixture(scope="module")
+def synthetic_folder(tmp_path_factory) -> Path:
+    """Four views of the demo room as a posed (idn) folder with exact depth as ground truth."""
+    scene = make_demo_scene(5, num_views=4, width=160, height=120, num_points=10).scene
+    views = [v for v in scene.views]
+    for v in views:
+        v.depth, v.normal = None, None
+    return write_idn_folder(tmp_path_factory.mktemp("room") / "posed", views)
+
+
+def _run(args: list[str]):
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code == 0, (r.output, r.stderr if hasattr(r, "stderr") else "", r.exception)
+    return r
+
+
+@pytest.mark.slow
+def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
+    out = tmp_path / "out"
+    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--num-source-views", "2", "--device", "cpu",
+              "--iterations", "3"])
+    assert "4 views (4 written" in r.output
+    s = json.loads((out / "summary.json").read_text())
+    assert s["predictor"] == "planesweep" and len(s["views"]) == 4
+    assert all(v["rule"] == "triangulated" and len(v["sources"]) == 2 for v in s["views"].values())
+    ws = read_output_workspace(out)
+    assert [v.name for v in ws.views] == sorted(s["targets"])
+    assert all((v.depth > 0).mean() > 0.99 for v in ws.views)  # the solver completes the maps
+    # eval works on the workspace unchanged. The room has a texture-less wall (a fifth of the
+    # pixels) that no stereo can measure; the solver fills it from the confident rest. Measured:
+    # Abs Rel 0.061, delta1 0.90 (confident pixels alone: 0.008); a broken sweep or pose convention
+    # gives Abs Rel > 0.3.
+    _run(["eval", str(out), str(synthetic_folder)])
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["mean"]["abs_rel"] < 0.08 and ev["mean"]["delta1"] > 0.85, ev["mean"]
+    _run(["fuse", str(out), "-o", str(tmp_path / "mesh.ply"), "--device", "cpu"])
+    assert (tmp_path / "mesh.ply").stat().st_size > 1000
+    # resume: nothing is redone
+    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--num-source-views", "2", "--device", "cpu"])
+    assert "(0 written, 4 already done)" in r.output
+
+
+@pytest.mark.slow
+@pytest.mark.realdata
+def test_mvs_hololens_frames(hololens, tmp_path):
+    out = tmp_path / "out"
+    frames = [f"{i:05d}" for i in range(100, 108)]
+    args = ["mvs", str(hololens), "-o", str(out), "--device", "cpu", "--max-image-size", "270", "--iterations", "3",
+            "--targets", "00104", "--targets", "00106"]
+    for f in frames:
+        args += ["--frames", f]
+    _run(args)
+    s = json.loads((out / "summary.json").read_text())
+    assert sorted(s["written"]) == ["00104.png", "00106.png"]
+    ws = read_output_workspace(out)
+    gt = cv2.imread(str(hololens / "depth" / "00104.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
+    gt = cv2.resize(gt, (270, 180), interpolation=cv2.INTER_NEAREST)
+    d = ws.view("00104.png").depth
+    m = (gt > 0) & (d > 0)
+    ratio = np.maximum(d[m] / gt[m], gt[m] / d[m])
+    # a loose sanity bound for 2 frames at half size (the benchmark measures quality)
+    assert (ratio < 1.25).mean() > 0.6
+
+
+def _fails(args: list[str], expect: str) -> None:
+    r = CliRunner().invoke(main, args)
+    assert r.exit_code != 0
+    assert r.exception is None or isinstance(r.exception, SystemExit), r.exception
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.stderr
+    assert expect in lines[0], lines[0]
+
+
+@pytest.fixture
+def small_dvmvs(tmp_path) -> Path:
+    """A tiny DeepVideoMVS-layout folder: 3 images, K.txt, poses.txt."""
+    root = tmp_path / "dv"
+    (root / "images").mkdir(parents=True)
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        cv2.imwrite(str(root / "images" / f"{i:05d}.png"), rng.integers(0, 255, (24, 32, 3), dtype=np.uint8))
+    np.savetxt(root / "K.txt", np.array([[30.0, 0, 15.5], [0, 30, 11.5], [0, 0, 1]]))
+    poses = np.stack([np.eye(4)] * 3)
+    poses[:, 0, 3] = [0.0, 0.1, 0.2]
+    np.savetxt(root / "poses.txt", poses.reshape(3, 16))
+    return root
+
+
+def test_bad_inputs_give_one_line(small_dvmvs, tmp_path):
+    out = str(tmp_path / "o")
+    _fails(["mvs", str(tmp_path / "nothing"), "-o", out], "not found")
+    _fails(["mvs", str(small_dvmvs), "-o", out, "--depth-range", "5", "1"], "depth range")
+    _fails(["mvs", str(small_dvmvs), "-o", out, "--targets", "00009"], "00009")
+    _fails(["mvs", str(small_dvmvs), "-o", out, "--weights", str(tmp_path / "missing.pt")], "missing.pt")
+
+    mismatched = tmp_path / "mismatched"
+    shutil.copytree(small_dvmvs, mismatched)
+    np.savetxt(mismatched / "poses.txt", np.eye(4).reshape(1, 16).repeat(2, 0))
+    _fails(["mvs", str(mismatched), "-o", out], "poses.txt")
+
+    no_poses = tmp_path / "no_poses"
+    shutil.copytree(small_dvmvs, no_poses)
+    (no_poses / "poses.txt").unlink()
+    _fails(["mvs", str(no_poses), "-o", out], str(no_poses))
+
+    corrupt = tmp_path / "corrupt"
+    shutil.copytree(small_dvmvs, corrupt)
+    (corrupt / "images" / "00001.png").write_bytes(b"\x89PNG not really")
+    _fails(["mvs", str(corrupt), "-o", out], "00001.png")
+
+    _fails(["train", str(tmp_path / "none.json")], "none.json")
+
+
+@pytest.mark.slow
+def test_mvs_on_a_colmap_sparse_model(demo_workspace, tmp_path):
+    """A COLMAP workspace: sparse points give the depth range, shared points pick the sources."""
+    ws, gt, _ = demo_workspace
+    out = tmp_path / "out"
+    _run(["mvs", str(ws), "-o", str(out), "--device", "cpu", "--iterations", "3", "--num-source-views", "2",
+          "--targets", "view_001.png", "--targets", "view_003.png"])
+    s = json.loads((out / "summary.json").read_text())
+    assert sorted(s["written"]) == ["view_001.png", "view_003.png"]
+    assert all(v["rule"] == "sparse-points" for v in s["views"].values())
+    _run(["eval", str(out), str(gt)])
+    ev = json.loads((out / "eval.json").read_text())
+    assert ev["matched"] == 2 and ev["mean"]["abs_rel"] < 0.1, ev["mean"]
+
+
+def test_train_command_writes_a_checkpoint(tmp_path):
+    cfg = {"output": str(tmp_path / "run"), "network": {"features": 8, "groups": 2, "channels3d": 4, "planes": 8,
+                                                         "normal_channels": 8},
+           "data": {"synthetic": True, "size": [48, 32], "synthetic_size": [48, 32]},
+           "stage1_steps": 2, "stage2_steps": 0, "batch_size": 1}
+    (tmp_path / "c.json").write_text(json.dumps(cfg))
+    r = _run(["train", str(tmp_path / "c.json")])
+    assert "2 steps" in r.output and (tmp_path / "run" / "final.pt").is_file()
+    # the checkpoint drives `mvs --weights`
+    from idnrefine.mvs.predictor import load_predictor
+    assert load_predictor(str(tmp_path / "run" / "final.pt")).name == "network"
