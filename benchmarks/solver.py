@@ -1,31 +1,47 @@
-"""Solver speed and memory: ms per iteration and peak memory, 640x480 and 2048x2048.
+"""Solver speed and memory: the fused kernels against a stacked-neighbour PyTorch baseline.
 
-Usage: ``python benchmarks/solver.py [--device cpu|cuda] [--sizes 640x480,2048x2048]``
+Usage::
 
-Each size runs in its own process so that peak memory (max RSS on CPU, the CUDA allocator's peak
-on GPU) belongs to that solve alone. ms/iteration is the slope between a 1- and a 6-iteration
-single-level solve (so affinity set-up is excluded); "full solve" is the default call (pyramid,
-10 iterations per level) on 0.5 %-sparse input, the densification case.
+    python benchmarks/solver.py [--device cpu|cuda] [--sizes 640x480,2048x2048] [--impls fast,stacked,torch]
+    python benchmarks/solver.py --large [--large-size 6000x4000] [--max-memory 4e9]
+
+Each (size, implementation) runs in its own process so that peak memory (max RSS minus the
+process's RSS once inputs exist and the kernels are loaded, on CPU; the CUDA allocator's peak on
+GPU) belongs to that solve alone. ms/iteration is the slope between a 1- and a (1+k)-iteration
+single-level solve, so one-off set-up (affinity, copies) is excluded; "peak" is that of the
+(1+k)-iteration solve, set-up included. Implementations:
+
+* ``fast``: ``solve(..., levels=1)`` with ``backend="auto"`` (numba on CPU, Triton on CUDA);
+* ``stacked``: ``benchmarks/baseline_stacked.py``, the authors' style (16 shifted copies stacked);
+* ``torch``: the differentiable reference (``backend="torch"``, a loop over neighbours).
+
+The bandwidth floor of an iteration is the bytes a fused iteration must move (every map read
+once and written once per step) divided by this machine's copy bandwidth (a large numpy copy).
+``--large`` solves one 24-megapixel view with ``solver.tiling.solve_tiled`` under a memory cap.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 
-def _scene(h: int, w: int, device: str):
+def _scene(h: int, w: int, device: str, seed: int = 0):
+    """A slanted plane with 2 % noise on depth and normals, a random-texture image, and 0.5 % sparse."""
     import numpy as np
     import torch
 
-    rng = np.random.default_rng(0)
+    rng = np.random.default_rng(seed)
     f = 0.8 * w
     K = torch.tensor([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1]], dtype=torch.float32)
     v, u = torch.meshgrid(torch.arange(h, dtype=torch.float32), torch.arange(w, dtype=torch.float32), indexing="ij")
@@ -33,15 +49,22 @@ def _scene(h: int, w: int, device: str):
     n = torch.tensor([0.3, -0.2, -1.0])
     n = n / n.norm()
     depth = (-2.0 / (n[:, None, None] * r).sum(0))[None, None]
-    normal = n.view(1, 3, 1, 1).expand(1, 3, h, w).contiguous()
+    g = torch.Generator().manual_seed(seed)
+    depth = depth * (1 + 0.02 * torch.randn(depth.shape, generator=g))
+    normal = n.view(1, 3, 1, 1) + 0.02 * torch.randn(1, 3, h, w, generator=g)
+    normal = normal / normal.norm(dim=1, keepdim=True)
     image = torch.tensor(rng.uniform(0, 255, (1, 3, h, w)), dtype=torch.float32)
-    conf = torch.ones(1, 1, h, w)
-    sparse = (torch.rand(1, 1, h, w, generator=torch.Generator().manual_seed(0)) < 0.005).float()
+    conf = torch.rand(1, 1, h, w, generator=g) * 0.5 + 0.5
+    sparse = (torch.rand(1, 1, h, w, generator=g) < 0.005).float()
     to = lambda x: x.to(device)  # noqa: E731
     return to(depth), to(normal), to(image), to(K[None]), to(conf), to(sparse)
 
 
-def child(h: int, w: int, device: str) -> dict:
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def child(h: int, w: int, device: str, impl: str, extra: int, full: bool) -> dict:
     import torch
 
     from idnrefine.solver import solve
@@ -49,55 +72,167 @@ def child(h: int, w: int, device: str) -> dict:
     torch.set_grad_enabled(False)
     depth, normal, image, K, conf, sparse = _scene(h, w, device)
     sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    if impl == "stacked":
+        from benchmarks.baseline_stacked import stacked_level
+
+        def run(it: int):
+            return stacked_level(depth, normal, conf, conf, image, K, iterations=it)
+    else:
+        backend = "auto" if impl == "fast" else "torch"
+
+        def run(it: int):
+            return solve(depth, normal, image, K, conf, iterations=it, levels=1, backend=backend)
+    # load / compile the kernels on a small crop, so that their code is in the baseline RSS
+    small = [x[..., :32, :32] for x in (depth, normal, image, conf)]
+    solve(small[0], small[1], small[2], K, small[3], iterations=1, levels=1,
+          backend="auto" if impl == "fast" else "torch")
+    sync()
     if device == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+        base = torch.cuda.memory_allocated() / 2**20
+    else:
+        base = _rss_mb()
 
-    def timed(**kw) -> float:
+    def timed(it: int) -> float:
         sync()
         t = time.perf_counter()
-        solve(depth, normal, image, K, conf, **kw)
+        out = run(it)
         sync()
+        del out
         return time.perf_counter() - t
 
-    timed(iterations=1, levels=1)  # warm-up
-    t1 = min(timed(iterations=1, levels=1) for _ in range(2))
-    t6 = min(timed(iterations=6, levels=1) for _ in range(2))
-    sync()
-    t = time.perf_counter()
-    res = solve(depth * sparse, None, image, K, sparse)
-    sync()
-    full = time.perf_counter() - t
-    out = {"size": f"{w}x{h}", "device": device, "ms_per_iteration": 1000 * (t6 - t1) / 5,
-           "full_sparse_solve_s": full, "levels": res.levels,
-           "coverage": float((res.depth > 0).float().mean())}
-    if device == "cuda":
-        out["peak_mb"] = torch.cuda.max_memory_allocated() / 2**20
-    else:
-        out["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - base_rss
+    t1 = timed(1)
+    tk = timed(1 + extra)
+    peak = (torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else _rss_mb()) - base
+    t1 = min(t1, timed(1))
+    tk = min(tk, timed(1 + extra))
+    out = {"size": f"{w}x{h}", "device": device, "impl": impl, "ms_per_iteration": 1000 * (tk - t1) / extra,
+           "peak_mb": peak, "solve_1_s": t1}
+    if full and impl == "fast":
+        t = time.perf_counter()
+        res = solve(depth * sparse, None, image, K, sparse)
+        sync()
+        out.update(full_sparse_solve_s=time.perf_counter() - t, levels=res.levels,
+                   coverage=float((res.depth > 0).float().mean()))
     return out
+
+
+def child_large(h: int, w: int, max_memory: float) -> dict:
+    """One ``h x w`` view through ``solve_tiled`` under ``max_memory`` bytes (CPU)."""
+    import numpy as np
+    import torch
+
+    from idnrefine.solver.tiling import solve_tiled
+
+    torch.set_grad_enabled(False)
+    base_rss = _rss_mb()
+    depth, normal, image, K, conf, sparse = _scene(h, w, "cpu")
+    # numpy float32 inputs as a caller would hold them (the torch scene is freed)
+    d = depth[0, 0].numpy().copy()
+    n = normal[0].permute(1, 2, 0).numpy().copy()
+    img = image[0].permute(1, 2, 0).numpy().copy()
+    c = conf[0, 0].numpy().copy()
+    k = K[0].numpy().astype(np.float64)
+    del depth, normal, image, conf, sparse
+    inputs_mb = (d.nbytes + n.nbytes + img.nbytes + c.nbytes) / 2**20
+    t = time.perf_counter()
+    res = solve_tiled(d, n, img, k, c, iterations=10, max_memory_bytes=max_memory)
+    secs = time.perf_counter() - t
+    return {"size": f"{w}x{h}", "megapixels": h * w / 1e6, "seconds": secs, "peak_rss_mb": _rss_mb(),
+            "peak_rss_above_start_mb": _rss_mb() - base_rss, "inputs_mb": inputs_mb,
+            "max_memory_mb": max_memory / 2**20, "levels": res.levels,
+            "filled": float((res.depth > 0).mean())}
+
+
+def bandwidth_gbs() -> float:
+    """Copy bandwidth of this machine: bytes read + written by a 512 MB numpy copy, best of 5."""
+    import numpy as np
+
+    a = np.ones(2**27, np.float32)
+    b = np.empty_like(a)
+    best = 1e9
+    for _ in range(5):
+        t = time.perf_counter()
+        np.copyto(b, a)
+        best = min(best, time.perf_counter() - t)
+    return 2 * a.nbytes / best / 1e9
+
+
+def bytes_per_iteration(h: int, w: int, n_offsets: int = 4, itemsize: int = 4) -> int:
+    """Minimum traffic of one fused iteration (anchor "current"): each step reads its input maps
+    and the compact affinity (2 per offset) once and writes its outputs once.
+
+    D-step: reads depth, normal (3), conf_d, conf_n + affinity, writes depth, conf_d.
+    N-step: reads depth, conf_d, normal (3), conf_n + affinity, writes normal (3), conf_n.
+    """
+    aff = 2 * n_offsets
+    maps = (6 + aff + 2) + (6 + aff + 4)
+    return maps * h * w * itemsize
+
+
+def _run_child(args: list[str]) -> dict:
+    out = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, cwd=ROOT)
+    if out.returncode != 0:
+        raise RuntimeError(f"child {args} failed:\n{out.stderr[-3000:]}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda" if _cuda() else "cpu")
     ap.add_argument("--sizes", default="640x480,2048x2048")
+    ap.add_argument("--impls", default="fast,stacked")
+    ap.add_argument("--extra", type=int, default=3, help="iterations of the slope (1 vs 1+extra)")
+    ap.add_argument("--large", action="store_true", help="only the tiled 24-megapixel solve")
+    ap.add_argument("--large-size", default="6000x4000")
+    ap.add_argument("--max-memory", type=float, default=3.5e9, help="bytes for the tiled solve")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--impl", default="fast", help=argparse.SUPPRESS)
+    ap.add_argument("--child-large", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         w, h = map(int, args.child.split("x"))
-        print(json.dumps(child(h, w, args.device)))
+        print(json.dumps(child(h, w, args.device, args.impl, args.extra, full=True)))
         return
-    rows = []
+    if args.child_large:
+        w, h = map(int, args.child_large.split("x"))
+        print(json.dumps(child_large(h, w, args.max_memory)))
+        return
+    if args.large:
+        r = _run_child(["--child-large", args.large_size, "--max-memory", str(args.max_memory)])
+        print("| size | MP | tiled solve (s) | peak RSS (MB) | inputs (MB) | cap (MB) | levels | filled |")
+        print("|---|---|---|---|---|---|---|---|")
+        print(f"| {r['size']} | {r['megapixels']:.0f} | {r['seconds']:.1f} | {r['peak_rss_mb']:.0f} | "
+              f"{r['inputs_mb']:.0f} | {r['max_memory_mb']:.0f} | {r['levels']} | {100 * r['filled']:.1f} % |")
+        return
+    impls = args.impls.split(",")
+    rows = {}
     for size in args.sizes.split(","):
-        out = subprocess.run([sys.executable, __file__, "--child", size, "--device", args.device],
-                             capture_output=True, text=True, check=True, cwd=ROOT)
-        rows.append(json.loads(out.stdout.strip().splitlines()[-1]))
-    print("| size | device | ms / iteration | peak memory (MB) | full sparse solve (s) | levels |")
-    print("|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"| {r['size']} | {r['device']} | {r['ms_per_iteration']:.1f} | {r['peak_mb']:.0f} | "
-              f"{r['full_sparse_solve_s']:.2f} | {r['levels']} |")
+        for impl in impls:
+            rows[size, impl] = _run_child(["--child", size, "--device", args.device, "--impl", impl,
+                                           "--extra", str(args.extra)])
+    bw = bandwidth_gbs() if args.device == "cpu" else None
+    print(f"device {args.device}, torch threads {os.environ.get('OMP_NUM_THREADS', 'default')}, "
+          f"{os.cpu_count()} cores" + (f", copy bandwidth {bw:.1f} GB/s" if bw else ""))
+    print("| size | impl | ms / iteration | peak MB | speed-up vs stacked | memory vs stacked | floor ms (bandwidth) | x floor |")
+    print("|---|---|---|---|---|---|---|---|")
+    for size in args.sizes.split(","):
+        w, h = map(int, size.split("x"))
+        ref = rows.get((size, "stacked"))
+        floor = 1000 * bytes_per_iteration(h, w) / (bw * 1e9) if bw else float("nan")
+        for impl in impls:
+            r = rows[size, impl]
+            sp = ref["ms_per_iteration"] / r["ms_per_iteration"] if ref else float("nan")
+            mem = r["peak_mb"] / ref["peak_mb"] if ref and ref["peak_mb"] > 0 else float("nan")
+            print(f"| {size} | {impl} | {r['ms_per_iteration']:.1f} | {r['peak_mb']:.0f} | {sp:.1f}x | "
+                  f"{mem:.3f} | {floor:.1f} | {r['ms_per_iteration'] / floor:.1f} |")
+    fast = [rows[s, "fast"] for s in args.sizes.split(",") if (s, "fast") in rows]
+    if fast:
+        print()
+        print("| size | full sparse solve (s) | levels | coverage |")
+        print("|---|---|---|---|")
+        for r in fast:
+            print(f"| {r['size']} | {r['full_sparse_solve_s']:.2f} | {r['levels']} | {100 * r['coverage']:.1f} % |")
 
 
 def _cuda() -> bool:

@@ -78,6 +78,26 @@ def _formats(value: str) -> tuple[str, ...]:
     return fmts
 
 
+def _memory(value: str | None, workers: int) -> int | None:
+    """``--max-memory``: bytes (suffixes K, M, G, T), or ``auto`` = available memory / workers."""
+    if value is None:
+        return None
+    v = value.strip().upper()
+    v = v[:-1] if len(v) > 1 and v.endswith("B") and not v[:-1].isdigit() else v  # 4GB -> 4G
+    if v == "AUTO":
+        import psutil
+
+        return int(0.8 * psutil.virtual_memory().available / max(1, workers))
+    mult = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+    try:
+        num = float(v[:-1]) * mult[v[-1]] if v[-1] in mult else float(v.rstrip("B"))
+    except ValueError:
+        num = -1
+    if num < 64 * 2**20:
+        raise IdnError(f"--max-memory: expected bytes of at least 64M (e.g. 4G) or auto, got {value!r}")
+    return int(num)
+
+
 @main.command("colmap")
 @click.argument("workspace", type=click.Path(path_type=str))
 @click.option("-o", "--output", "out", required=True, type=click.Path(path_type=str), help="Output workspace.")
@@ -90,7 +110,14 @@ def _formats(value: str) -> tuple[str, ...]:
 @click.option("--num-source-views", type=int, default=4, show_default=True)
 @click.option("--formats", default="png", show_default=True, help="Extra map formats: exr,npy,png,pfm.")
 @click.option("--overwrite", is_flag=True, help="Redo views already done (default: resume).")
-def colmap_cmd(workspace, out, input_, device, iterations, max_image_size, images, num_source_views, formats, overwrite):
+@click.option("--workers", type=int, default=1, show_default=True, help="Views refined in parallel (processes).")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
+              help="Run the views on this Dask distributed scheduler (retried on worker failure).")
+@click.option("--max-memory", default=None, metavar="BYTES|auto",
+              help="Solver memory per worker, e.g. 4G; larger views are solved in tiles. "
+                   "auto: the available memory shared by the workers.")
+def colmap_cmd(workspace, out, input_, device, iterations, max_image_size, images, num_source_views, formats, overwrite,
+               workers, scheduler, max_memory):
     """Refine the depth and normal maps of a COLMAP workspace."""
     _passive_omp()
     from idnrefine.pipeline import run_colmap
@@ -100,7 +127,8 @@ def colmap_cmd(workspace, out, input_, device, iterations, max_image_size, image
         s = run_colmap(workspace, out, input=input_, device=device, iterations=iterations,
                        max_image_size=max_image_size, images=list(images) or None,
                        num_source_views=num_source_views, formats=_formats(formats), overwrite=overwrite,
-                       progress=progress)
+                       progress=progress, workers=workers, scheduler=scheduler,
+                       max_memory=_memory(max_memory, workers))
     finally:
         bar.close()
     click.echo(f"{s['views']} views ({len(s['processed'])} refined, {len(s['skipped'])} already done) -> {out}")
@@ -192,10 +220,12 @@ def demo_cmd(out, seed, device):
 @click.option("--targets", "targets", multiple=True, help="Only these target views (name, stem or index; repeatable).")
 @click.option("--every", type=int, default=1, show_default=True, help="Every N-th view is a target.")
 @click.option("--frames", "frames", multiple=True, help="Read only these frames of a posed folder (repeatable).")
+@click.option("--layout", type=click.Choice(["auto", "colmap", "idn", "deepvideomvs", "scannet", "tum"]), default="auto",
+              show_default=True, help="Input layout (auto-detected).")
 @click.option("--formats", default="png", show_default=True, help="Extra map formats: exr,npy,png,pfm.")
 @click.option("--overwrite", is_flag=True, help="Redo views already done (default: resume).")
 def mvs_cmd(input_path, out, num_source_views, depth_range, max_image_size, device, weights, iterations,
-            targets, every, frames, formats, overwrite):
+            targets, every, frames, layout, formats, overwrite):
     """Dense depth, normals and confidence from posed images (no COLMAP dense, no CUDA needed)."""
     _passive_omp()
     from idnrefine.mvs.run import run_mvs
@@ -207,7 +237,7 @@ def mvs_cmd(input_path, out, num_source_views, depth_range, max_image_size, devi
         s = run_mvs(input_path, out, weights=weights, num_source_views=num_source_views,
                     depth_range=tuple(depth_range) if depth_range else None, max_image_size=max_image_size,
                     device=str(dev), iterations=iterations, targets=list(targets) or None, every=every,
-                    frames=list(frames) or None, overwrite=overwrite, formats=_formats(formats),
+                    frames=list(frames) or None, layout=layout, overwrite=overwrite, formats=_formats(formats),
                     progress=progress)
     finally:
         bar.close()

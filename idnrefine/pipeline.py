@@ -94,7 +94,8 @@ def _fill_nearest(depth: np.ndarray, normal: np.ndarray, conf: np.ndarray) -> tu
 
 def refine_view(view: View, sources: Sequence[View], *, device: str | torch.device = "cpu", iterations: int = 10,
                 tau: float = DEFAULT_TAU, rule: str = "kth", k: int = 2, unobserved: float = 1.0,
-                geometric: bool | None = None, solver_kwargs: dict | None = None) -> RefineResult:
+                geometric: bool | None = None, solver_kwargs: dict | None = None,
+                max_memory_bytes: int | None = None) -> RefineResult:
     """Hybrid confidence against ``sources``, then the depth-normal solver.
 
     Args:
@@ -104,10 +105,19 @@ def refine_view(view: View, sources: Sequence[View], *, device: str | torch.devi
         iterations: solver iterations per pyramid level.
         tau, rule, k, unobserved, geometric: see :func:`idnrefine.confidence.view_confidence`.
         solver_kwargs: extra keyword arguments of :func:`idnrefine.solver.solve`.
+        max_memory_bytes: on CPU, solve in tiles within this many bytes
+            (:func:`idnrefine.solver.tiling.solve_tiled`; views that fit are solved whole).
     Returns:
         :class:`RefineResult` at the view's resolution.
     """
     from idnrefine.solver import solve  # the solver is heavy to import; only refine needs it
+
+    if max_memory_bytes is not None and torch.device(device).type == "cpu":
+        from functools import partial
+
+        from idnrefine.solver.tiling import solve_tiled
+
+        solve = partial(solve_tiled, max_memory_bytes=max_memory_bytes)  # noqa: F811
 
     t0 = time.perf_counter()
     dev = torch.device(device) if not isinstance(device, torch.device) else device
@@ -288,11 +298,75 @@ def _summarise(per_view: dict[str, dict]) -> dict:
             "rejected": mean("rejected")}
 
 
+@dataclass(frozen=True)
+class ViewJob:
+    """Everything one view's refinement needs, picklable and small: workers read their own inputs.
+
+    Attributes:
+        workspace: the COLMAP workspace; out: the output workspace (already initialised).
+        name: the target view; sources: its source views (for the geometric confidence).
+        input: ``dense`` or ``sparse`` (resolved by the caller, so that every worker reads alike).
+        depth_scale: depth scale of the PNG copies.
+        options: ``device, iterations, max_image_size, tau, rule, k, formats, overwrite,
+            solver_kwargs, max_memory_bytes`` (see :func:`run_colmap`).
+    """
+
+    workspace: str
+    out: str
+    name: str
+    sources: tuple[str, ...]
+    input: str
+    depth_scale: float
+    options: dict = field(default_factory=dict)
+
+
+def process_view(job: ViewJob, scene: Scene | None = None) -> dict:
+    """Refine one view and write its maps (atomically, the preview last); return its stats.
+
+    The one per-view function of the CLI, the Python API and the parallel / distributed runners
+    (:mod:`idnrefine.parallel`). Without ``scene`` it reads the target and its sources from
+    ``job.workspace`` itself (only those views), so nothing large travels with the job.
+    """
+    from idnrefine.io.workspace import OutputWorkspace
+
+    o = job.options
+    if scene is None:
+        from idnrefine.io.colmap import read_colmap
+
+        scene = read_colmap(job.workspace, input=job.input, images=[job.name, *job.sources])
+    max_size = o.get("max_image_size")
+
+    def scaled(name: str) -> View:
+        v = scene.view(name)
+        return downscale_view(v, max_size) if max_size else v
+
+    full = scene.view(job.name)
+    target = scaled(job.name)
+    res = refine_view(target, [scaled(s) for s in job.sources], device=resolve_device(o.get("device", "auto")),
+                      iterations=o.get("iterations", 10), tau=o.get("tau", DEFAULT_TAU), rule=o.get("rule", "kth"),
+                      k=o.get("k", 2), solver_kwargs=o.get("solver_kwargs"),
+                      max_memory_bytes=o.get("max_memory_bytes"))
+    up = upscale_result(res, target, full)
+    stats = dict(res.stats)
+    valid_in = np.isfinite(full.depth) & (full.depth > 0)
+    stats.update(coverage_before=float(valid_in.mean()),
+                 coverage_after=float(np.mean(np.isfinite(up.depth) & (up.depth > 0))),
+                 mean_confidence=float(up.confidence.mean()),
+                 processed_size=[target.width, target.height], height=full.height, width=full.width)
+    depth, confidence, clamped = _clamp_depth(up.depth, up.confidence, job.depth_scale)
+    stats["clamped"] = clamped
+    ow = OutputWorkspace(job.out, overwrite=bool(o.get("overwrite", False)), depth_scale=job.depth_scale)
+    ow.write_view(job.name, depth, up.normal, confidence, formats=tuple(o.get("formats", ("png",))),
+                  input_depth=full.depth, image=full.image)
+    return stats
+
+
 def run_colmap(workspace: str | Path, out: str | Path, *, input: str = "auto", device: str = "auto",
                iterations: int = 10, max_image_size: int | None = None, images: Sequence[str] | None = None,
                num_source_views: int = 4, formats: Sequence[str] = ("png",), overwrite: bool = False,
                progress: Progress | None = None, tau: float = DEFAULT_TAU, rule: str = "kth", k: int = 2,
-               min_angle_deg: float = 1.0, solver_kwargs: dict | None = None) -> dict:
+               min_angle_deg: float = 1.0, solver_kwargs: dict | None = None, workers: int = 1,
+               scheduler: str | None = None, max_memory: int | None = None) -> dict:
     """Refine every (or the selected) registered view of a COLMAP workspace.
 
     Args:
@@ -309,6 +383,10 @@ def run_colmap(workspace: str | Path, out: str | Path, *, input: str = "auto", d
         progress: ``progress(stage, done, total)``; stages ``read``, ``select``, then per view
             ``refine`` (confidence + solver), ``write`` and ``view`` (done = views finished).
         tau, rule, k, min_angle_deg, solver_kwargs: confidence and solver parameters.
+        workers: views refined in parallel by this many processes (``idnrefine.parallel``).
+        scheduler: address of a Dask distributed scheduler (``tcp://HOST:PORT``): views run
+            there, retried on worker failure. Results are those of the serial run.
+        max_memory: bytes per worker for the solver (larger views are solved in tiles, CPU).
     Returns:
         the summary also written to ``OUT/summary.json``.
     """
@@ -352,42 +430,42 @@ def run_colmap(workspace: str | Path, out: str | Path, *, input: str = "auto", d
         except (json.JSONDecodeError, AttributeError):
             previous = {}
 
-    small: dict[str, View] = {}
-
-    def scaled(name: str) -> View:
-        if name not in small:
-            v = scene.view(name)
-            small[name] = downscale_view(v, max_image_size) if max_image_size else v
-        return small[name]
-
     per_view = dict(previous)
     done_now, skipped = [], []
     n = len(targets)
-    for i, name in enumerate(targets):
+    if workers < 1:
+        raise IdnError(f"--workers must be at least 1, got {workers}")
+    # per-view work behind one function (process_view) shared with idnrefine.parallel
+    options = dict(device=dev.type, iterations=iterations, max_image_size=max_image_size, tau=tau, rule=rule, k=k,
+                   formats=tuple(formats), overwrite=overwrite, solver_kwargs=solver_kwargs,
+                   max_memory_bytes=max_memory)
+    resolved = scene.meta.get("input") or ("sparse" if input == "auto" else input)
+    jobs = []
+    for name in targets:
         if not overwrite and ow.is_done(name):
             skipped.append(name)
-            say("view", i + 1, n)
-            continue
-        say("refine", i, n)
-        full = scene.view(name)
-        target = scaled(name)
-        res = refine_view(target, [scaled(s) for s in sources.get(name, [])], device=dev, iterations=iterations,
-                          tau=tau, rule=rule, k=k, solver_kwargs=solver_kwargs)
-        say("write", i, n)
-        up = upscale_result(res, target, full)
-        stats = dict(res.stats)
-        valid_in = np.isfinite(full.depth) & (full.depth > 0)
-        stats.update(coverage_before=float(valid_in.mean()),
-                     coverage_after=float(np.mean(np.isfinite(up.depth) & (up.depth > 0))),
-                     mean_confidence=float(up.confidence.mean()),
-                     processed_size=[target.width, target.height], height=full.height, width=full.width)
-        depth, confidence, clamped = _clamp_depth(up.depth, up.confidence, depth_scale)
-        stats["clamped"] = clamped
-        ow.write_view(name, depth, up.normal, confidence, formats=tuple(formats), input_depth=full.depth,
-                      image=full.image)
+        else:
+            jobs.append(ViewJob(str(ws), str(out), name, tuple(sources.get(name, [])), resolved, depth_scale,
+                                options))
+    say("view", len(skipped), n)
+
+    def finished(name: str, stats: dict) -> None:
         per_view[name] = stats
         done_now.append(name)
-        say("view", i + 1, n)
+        say("view", len(skipped) + len(done_now), n)
+
+    if scheduler is None and workers == 1:
+        for job in jobs:
+            say("refine", len(skipped) + len(done_now), n)
+            finished(job.name, process_view(job, scene))
+    elif jobs:
+        from idnrefine import parallel
+
+        if scheduler is not None:
+            parallel.run_dask(jobs, scheduler, on_done=finished)
+        else:
+            parallel.run_local(jobs, workers, on_done=finished)
+        done_now.sort(key=targets.index)
 
     summary = {
         "workspace": str(ws), "output": str(out), "input": scene.meta.get("input"),

@@ -156,3 +156,17 @@ def test_train_command_writes_a_checkpoint(tmp_path):
     # the checkpoint drives `mvs --weights`
     from idnrefine.mvs.predictor import load_predictor
     assert load_predictor(str(tmp_path / "run" / "final.pt")).name == "network"
+
+
+def test_mvs_forced_wrong_layout_is_one_clear_error(tmp_path):
+    from click.testing import CliRunner
+
+    from idnrefine.cli import main
+
+    folder = tmp_path / "not-tum"
+    (folder / "images").mkdir(parents=True)
+    r = CliRunner().invoke(main, ["mvs", str(folder), "-o", str(tmp_path / "out"), "--layout", "tum"])
+    assert r.exit_code != 0
+    lines = [l for l in r.output.strip().splitlines() if l]
+    assert len(lines) == 1 and lines[0].startswith("error:"), r.output
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").rglob("*.bin"))

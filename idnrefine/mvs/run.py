@@ -143,24 +143,28 @@ def refine_prediction(target: View, initial: dict[str, np.ndarray], neighbours: 
             "stats": r.stats}
 
 
-def read_mvs_input(path: str | Path, frames: Sequence[str | int] | None = None) -> Scene:
+def read_mvs_input(path: str | Path, frames: Sequence[str | int] | None = None, layout: str = "auto") -> Scene:
     """A COLMAP workspace / sparse model or a posed-image folder, as a Scene (all views; ``frames``
-    only matter for posed folders, whose readers accept them)."""
+    only matter for posed folders, whose readers accept them). ``layout``: ``auto``, ``colmap``,
+    or a posed layout of :func:`idnrefine.io.posed.read_posed` to force it."""
     from idnrefine.io.colmap import find_model
 
     path = Path(path)
     if not path.exists():
         raise IdnError("input not found", path)
-    try:
-        find_model(path)
-        is_colmap = True
-    except IdnError:
-        is_colmap = False
+    if layout == "auto":
+        try:
+            find_model(path)
+            is_colmap = True
+        except IdnError:
+            is_colmap = False
+    else:
+        is_colmap = layout == "colmap"
     if is_colmap:
         from idnrefine.io.colmap import read_colmap
         return read_colmap(path, input="sparse")
     from idnrefine.io.posed import read_posed
-    return read_posed(path, frames=frames)
+    return read_posed(path, layout=layout, frames=frames)
 
 
 def _with_range_hint(view: View, rng: dict | None) -> View:
@@ -277,7 +281,7 @@ def run_mvs(input: str | Path, out: str | Path, *, predictor: Predictor | None =
             weights: str | Path | None = None, num_source_views: int = 3,
             depth_range: tuple[float, float] | None = None, max_image_size: int | None = None,
             device: str = "cpu", iterations: int = 10, consistency_views: int = 2, targets: Sequence[str | int] | None = None,
-            every: int = 1, frames: Sequence[str | int] | None = None, overwrite: bool = False,
+            every: int = 1, frames: Sequence[str | int] | None = None, layout: str = "auto", overwrite: bool = False,
             formats: Sequence[str] = ("png",), progress: Progress | None = None) -> dict:
     """Dense depth + normals + confidence for posed images, refined by the solver.
 
@@ -294,6 +298,7 @@ def run_mvs(input: str | Path, out: str | Path, *, predictor: Predictor | None =
             target's depth is checked against (multi-view consistency; 0 disables it).
         targets: target view names / stems / indices (default: every ``every``-th view).
         frames: restrict which frames of a posed folder are read at all (sources come only from these).
+        layout: ``auto`` (detect), ``colmap`` or a posed layout of :func:`idnrefine.io.posed.read_posed`.
         overwrite: start the workspace afresh instead of resuming.
         progress: ``(stage, done, total)`` callback.
     Returns:
@@ -306,7 +311,7 @@ def run_mvs(input: str | Path, out: str | Path, *, predictor: Predictor | None =
         raise IdnError(f"depth range must satisfy 0 < MIN < MAX, got {depth_range[0]} {depth_range[1]}")
     if num_source_views < 1:
         raise IdnError(f"--num-source-views must be at least 1, got {num_source_views}")
-    scene = read_mvs_input(input, frames)
+    scene = read_mvs_input(input, frames, layout)
     if len(scene.views) < 2:
         raise IdnError("multi-view stereo needs at least two posed images", input)
     scene = dataclasses.replace(scene, views=[resize_view(v, max_image_size) for v in scene.views])

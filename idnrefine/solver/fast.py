@@ -17,6 +17,13 @@ anchors, general ``K`` (rays ``K^-1 (u, v, 1)``, neighbour ray ``r_i + K^-1 (dx,
 wrap-around (a neighbour outside the image does not exist). The N-step reads only the new depth
 and depth confidence of the neighbours, so normals and their confidence are updated in place.
 
+Measured (``benchmarks/solver.py``, 2 shared cores, float32): 97 ms / iteration at 640x480 and
+1.31 s at 2048x2048, 4.2x and 10.8x faster than the stacked-neighbour PyTorch baseline, with
+1/30 and 1/26 of its peak memory; ~60x above the memory-bandwidth floor, i.e. compute bound
+in scalar code: LLVM does not vectorise these loops (checked in the assembly; unrolling the 16
+neighbours with constant offsets gave only 1.5x). ``error_model="numpy"`` drops numba's
+zero-division checks: every division here is guarded already.
+
 Memory: the affinity is symmetric (``w_ij`` at ``i`` for offset ``(dy, dx)`` equals ``w_ji`` at
 ``j`` for ``(-dy, -dx)``, bit for bit), so :func:`compact_affinity` stores 8 of the 16 maps and the
 kernels read "up" and "left" neighbours' weights at the neighbour. A level then needs the
@@ -104,8 +111,9 @@ def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alph
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
 
     Per row, neighbours outer and pixels inner: the inner loop streams contiguous memory without
-    bounds tests (each neighbour's valid x-range is cut in advance) and without branches (selects),
-    so LLVM vectorises it; per-pixel sums live in row buffers that stay in L1.
+    bounds tests (each neighbour's valid x-range is cut in advance) and without branches (selects);
+    per-pixel sums live in row buffers that stay in L1. (Measured: LLVM still keeps this loop
+    scalar, ~9 ns per neighbour visit on the 2-core dev machine; the module docstring.)
     """
     h, w = depth.shape
     nk = dys.shape[0]
@@ -156,13 +164,15 @@ def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alph
                 c_dj = np.float64(cd[yj, xj])
                 pden = nx * rx[x] + ny * ry[x] + nz * rz[x]
                 pnum = nx * (rx[x] + sx) + ny * (ry[x] + sy) + nz * (rz[x] + sz)
-                ok = pden < lim[x]
-                ratio = pnum / (pden if ok else -1.0)
-                # the range test also rejects inf and NaN, i.e. it is the reference's isfinite too
-                ok = ok and ratio > ratio_min and ratio < ratio_max and d_j > 0.0
+                front = pden < lim[x]
+                ratio = pnum / (pden if front else -1.0)
+                # the range test also rejects inf and NaN, i.e. it is the reference's isfinite too;
+                # bitwise & (no short circuit) keeps the loop free of branches
+                has_j = d_j > 0.0
+                ok = front & (ratio > ratio_min) & (ratio < ratio_max) & has_j
                 cw = c_dj * np.float64(cn[yj, xj]) * a
                 wv = cw if ok else 0.0
-                fb = cw if ((not ok) and d_j > 0.0) else 0.0
+                fb = cw if (has_j & (ok ^ True)) else 0.0
                 ca = c_dj * a
                 num[x] += wv * (d_j * ratio)
                 den[x] += wv

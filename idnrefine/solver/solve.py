@@ -96,7 +96,7 @@ BACKENDS = ("auto", "torch", "numba", "triton")
 def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
     """``auto``: the differentiable torch path when a gradient is wanted (grad mode on and an input
     requires grad), else the fused kernels: numba on CPU, Triton on CUDA (``solver.fast``)."""
-    from idnrefine.solver import fast, fast_triton
+    from idnrefine.solver import fast
 
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
@@ -108,8 +108,11 @@ def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
     dev = ts[0].device if ts else torch.device("cpu")
     if dev.type == "cpu" and fast.numba_available():
         return "numba"
-    if dev.type == "cuda" and fast_triton.available():
-        return "triton"
+    if dev.type == "cuda":
+        from idnrefine.solver import fast_triton  # imports triton: only where it can run
+
+        if fast_triton.available():
+            return "triton"
     return "torch"
 
 

@@ -1,0 +1,198 @@
+"""The fused numba kernels (``solver.fast``) reproduce the torch reference level and solve."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from idnrefine.demo.planes import four_planes
+from idnrefine.geometry import neighbour_offsets
+from idnrefine.solver import bilateral_affinity, fast, solve
+from idnrefine.solver.solve import _solve_level, resolve_backend
+
+pytestmark = pytest.mark.skipif(not fast.numba_available(), reason="numba not installed")
+
+LEVEL = dict(offsets=(1, 3, 5, 10), alpha=1.0, sigma_spatial=5.0, sigma_color=50.0, decay=0.9)
+
+
+def _noisy_planes(size=96, p=0.5, seed=1):
+    """The four-planes scene with a share ``p`` of depths and normals replaced by noise (conf 0.05)."""
+    image, K, depth, normal, _ = four_planes(size, f=float(size))
+    rng = np.random.default_rng(seed)
+    mask = rng.random(depth.shape) < p
+    d = depth.copy()
+    d[mask] = rng.uniform(depth.min() * 0.5, depth.max() * 1.5, mask.sum())
+    n = normal.copy()
+    rn = rng.normal(size=(mask.sum(), 3))
+    rn[:, 2] = -np.abs(rn[:, 2])
+    n[mask] = rn / np.linalg.norm(rn, axis=1, keepdims=True)
+    conf = np.where(mask, 0.05, 1.0)
+    return image, K, d, n, conf, conf.copy()
+
+
+def _sparse(size=96, seed=0):
+    image, K, depth, normal, _ = four_planes(size, f=float(size))
+    keep = np.random.default_rng(seed).random(depth.shape) < 0.05
+    n = np.broadcast_to(np.array([0.0, 0.0, -1.0]), normal.shape).copy()
+    return image, K, np.where(keep, depth, 0.0), n, keep.astype(float), 0.5 * keep
+
+
+def _realish(seed=2):
+    """Smooth random surface (sum of sines), general K (skew, fx != fy, off-centre), 5 % holes,
+    1 % depth noise, noisy normals, random confidences (0 at holes) and a textured image."""
+    rng = np.random.default_rng(seed)
+    h, w = 70, 90
+    K = np.array([[80.0, 1.5, 40.0], [0.0, 95.0, 37.0], [0.0, 0.0, 1.0]])
+    v, u = np.mgrid[0:h, 0:w].astype(float)
+    depth = 3 + 0.3 * np.sin(u / 9.0) + 0.2 * np.cos(v / 7.0) + 0.1 * (u > 50)
+    depth *= 1 + 0.01 * rng.normal(size=depth.shape)
+    depth[rng.random(depth.shape) < 0.05] = 0
+    n = rng.normal(size=(h, w, 3)) * 0.1 + np.array([0.1, -0.1, -1.0])
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    image = np.clip(128 + 60 * np.sin(u / 5.0)[..., None] * np.array([1, 0.5, -1]) + rng.normal(0, 5, (h, w, 3)), 0, 255)
+    has = depth > 0  # as solve()'s cleaning: no confidence without depth
+    return image, K, depth, n, has * rng.uniform(0.1, 1, (h, w)), has * rng.uniform(0.1, 1, (h, w))
+
+
+SCENES = {"noisy_planes": _noisy_planes, "sparse": _sparse, "realish": _realish}
+
+
+def _batch(scenes, dtype):
+    def t(x, kind):
+        x = torch.as_tensor(np.asarray(x), dtype=dtype)
+        return x.permute(2, 0, 1) if kind == 3 else (x[None] if kind == 1 else x)
+
+    cols = list(zip(*scenes))
+    image, K, d, n, cd, cn = ([t(x, k) for x in c] for c, k in zip(cols, (3, 0, 1, 3, 1, 1)))
+    return [torch.stack(list(x)) for x in (d, n, cd, cn, image, K)]
+
+
+def _close(ref, out, depth_rtol, normal_atol, conf_atol):
+    d_ref, n_ref, cd_ref, cn_ref = ref
+    d, n, cd, cn = out
+    rel = (d - d_ref).abs() / d_ref.abs().clamp(min=1e-12)
+    assert float(rel.max()) < depth_rtol
+    assert float((n - n_ref).abs().max()) < normal_atol
+    assert float((cd - cd_ref).abs().max()) < conf_atol
+    assert float((cn - cn_ref).abs().max()) < conf_atol
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+@pytest.mark.parametrize("anchor", ["current", "initial"])
+def test_level_float32_matches_torch(scene, anchor):
+    d, n, cd, cn, image, K = _batch([SCENES[scene]()], torch.float32)
+    kw = dict(LEVEL, iterations=4, anchor=anchor)
+    ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
+    out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
+    _close(ref, out, 1e-4, 1e-4, 1e-4)
+    assert (out[0] != d).any()  # it did something
+
+
+def test_level_float64_batch_general_K_is_exact():
+    """Batch of two different scenes (and K) in float64: agreement to rounding."""
+    a, b = _realish(2), _realish(5)
+    b = (b[0], b[1] * np.array([[1.1, 1, 1], [1, 0.9, 1], [1, 1, 1]]), *b[2:])
+    d, n, cd, cn, image, K = _batch([a, b], torch.float64)
+    for anchor in ("current", "initial"):
+        kw = dict(LEVEL, iterations=3, anchor=anchor)
+        ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
+        out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
+        _close(ref, out, 1e-10, 1e-10, 1e-10)
+
+
+def test_level_reuses_a_given_full_affinity_and_leaves_inputs_alone():
+    d, n, cd, cn, image, K = _batch([_noisy_planes(64)], torch.float64)
+    copies = [x.clone() for x in (d, n, cd, cn)]
+    aff = bilateral_affinity(image, LEVEL["offsets"], 5.0, 50.0)
+    kw = dict(LEVEL, iterations=2, anchor="current")
+    ref = _solve_level(d, n, cd, cn, image, K, backend="torch", affinity=aff, **kw)
+    out = _solve_level(d, n, cd, cn, image, K, backend="numba", affinity=aff, **kw)
+    _close(ref, out, 1e-10, 1e-10, 1e-10)
+    for x, c in zip((d, n, cd, cn), copies):
+        assert torch.equal(x, c)
+
+
+def test_compact_affinity_is_the_symmetric_half():
+    image = 255 * torch.rand(1, 3, 23, 31, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    offsets = (1, 3, 5, 10)
+    full = bilateral_affinity(image, offsets)[0].numpy()
+    half = fast.compact_affinity(image[0].numpy(), offsets, 5.0, 50.0, dtype=np.float64)
+    dys, dxs, ch, at_j = fast.neighbour_table(offsets, compact=True)
+    h, w = full.shape[1:]
+    for k, (dy, dx) in enumerate(neighbour_offsets(offsets)):
+        for y in range(h):
+            for x in range(w):
+                yj, xj = y + dy, x + dx
+                inside = 0 <= yj < h and 0 <= xj < w
+                want = half[ch[k], yj, xj] if (inside and at_j[k]) else (half[ch[k], y, x] if inside else 0.0)
+                assert abs(full[k, y, x] - want) < 1e-14, (k, y, x)
+
+
+@pytest.mark.parametrize("anchor", ["current", "initial"])
+def test_full_pyramid_solve_matches_torch(anchor):
+    """Through ``solve()`` (pyramid, estimated normals) on sparse input. In float32 the torch path
+    itself is ~1e-4 from float64 here (the 2x2 fits of sparse pyramids are ill-conditioned), so the
+    float32 fast path is checked against float64 torch, and float64 against float64."""
+    image, K, depth, _, _ = four_planes(128, f=128.0, seed=0)
+    keep = np.random.default_rng(0).random(depth.shape) < 0.01
+    sparse = np.where(keep, depth, 0.0)
+    ref = solve(sparse, None, image, K, keep.astype(float), anchor=anchor, backend="torch")
+    f64 = solve(sparse, None, image, K, keep.astype(float), anchor=anchor, backend="numba")
+    f32 = solve(sparse.astype(np.float32), None, image, K, keep.astype(np.float32), anchor=anchor, backend="numba")
+    assert ref.levels == f64.levels == f32.levels > 1
+    np.testing.assert_allclose(f64.depth, ref.depth, rtol=1e-9)
+    np.testing.assert_allclose(f64.normal, ref.normal, atol=1e-8)
+    np.testing.assert_allclose(f64.confidence, ref.confidence, atol=1e-9)
+    np.testing.assert_allclose(f32.depth, ref.depth, rtol=1e-4)
+    np.testing.assert_allclose(f32.normal, ref.normal, atol=1e-4)
+    np.testing.assert_allclose(f32.confidence, ref.confidence, atol=1e-4)
+
+
+def test_full_solve_noisy_planes_float32_matches_torch_float32():
+    image, K, d, n, conf, _ = _noisy_planes(96, p=0.9)
+    kw = dict(iterations=5)
+    ref = solve(d.astype(np.float32), n.astype(np.float32), image, K, conf.astype(np.float32), backend="torch", **kw)
+    out = solve(d.astype(np.float32), n.astype(np.float32), image, K, conf.astype(np.float32), backend="numba", **kw)
+    np.testing.assert_allclose(out.depth, ref.depth, rtol=1e-4)
+    np.testing.assert_allclose(out.normal, ref.normal, atol=1e-4)
+
+
+def test_auto_backend_uses_torch_only_when_a_gradient_is_wanted(monkeypatch):
+    d = torch.ones(1, 1, 8, 8)
+    assert resolve_backend("auto", d) == "numba"
+    g = d.clone().requires_grad_(True)
+    assert resolve_backend("auto", g) == "torch"
+    with torch.no_grad():
+        assert resolve_backend("auto", g) == "numba"
+    assert resolve_backend("triton", d) == "triton"
+    with pytest.raises(ValueError):
+        resolve_backend("cuda", d)
+    monkeypatch.setenv("IDNREFINE_NO_NUMBA", "1")
+    assert resolve_backend("auto", d) == "torch"
+
+
+def test_auto_dispatch_keeps_gradients():
+    image, K, d, n, conf, _ = _noisy_planes(24)
+    dt = torch.as_tensor(d, dtype=torch.float64)[None, None].requires_grad_(True)
+    nt = torch.as_tensor(n, dtype=torch.float64).permute(2, 0, 1)[None]
+    it = torch.as_tensor(image, dtype=torch.float64).permute(2, 0, 1)[None]
+    res = solve(dt, nt, it, torch.as_tensor(K)[None], torch.as_tensor(conf)[None, None], iterations=2)
+    res.depth.sum().backward()
+    assert dt.grad is not None and torch.isfinite(dt.grad).all()
+
+
+def test_stacked_baseline_implements_the_same_level():
+    """``benchmarks/baseline_stacked.py`` (the speed baseline) is the same maths."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "baseline_stacked.py"
+    spec = importlib.util.spec_from_file_location("baseline_stacked", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    d, n, cd, cn, image, K = _batch([_realish()], torch.float64)
+    for anchor in ("current", "initial"):
+        kw = dict(LEVEL, iterations=3, anchor=anchor)
+        ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
+        _close(ref, mod.stacked_level(d, n, cd, cn, image, K, **kw), 1e-10, 1e-10, 1e-10)
