@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 from pathlib import Path
 
@@ -15,17 +14,9 @@ from idnrefine.io.colmap import find_model, read_colmap, sparse_confidence, spar
 from idnrefine.io.colmap_dense import write_array
 from idnrefine.io.view import Scene, View
 from idnrefine.io.workspace import OutputWorkspace
+from helpers import tree_hash
 
 pycolmap = pytest.importorskip("pycolmap")
-
-
-def tree_hash(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        h.update(str(p.relative_to(root)).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
 
 
 @pytest.fixture

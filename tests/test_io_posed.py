@@ -12,15 +12,7 @@ import pytest
 
 from idnrefine.errors import IdnError
 from idnrefine.io.posed import detect_layout, read_posed, write_idn_folder
-
-
-def tree_hash(root: Path) -> str:
-    h = hashlib.sha256()
-    for p in sorted(root.rglob("*")):
-        h.update(str(p.relative_to(root)).encode())
-        if p.is_file():
-            h.update(p.read_bytes())
-    return h.hexdigest()
+from helpers import tree_hash
 
 
 def c2w(T: np.ndarray) -> np.ndarray:
