@@ -17,10 +17,10 @@ anchors, general ``K`` (rays ``K^-1 (u, v, 1)``, neighbour ray ``r_i + K^-1 (dx,
 wrap-around (a neighbour outside the image does not exist). The N-step reads only the new depth
 and depth confidence of the neighbours, so normals and their confidence are updated in place.
 
-Measured (``benchmarks/solver.py``, 2 shared cores, float32): 97 ms / iteration at 640x480 and
-1.31 s at 2048x2048, 4.2x and 10.8x faster than the stacked-neighbour PyTorch baseline, with
-1/30 and 1/26 of its peak memory; ~60x above the memory-bandwidth floor, i.e. compute bound
-in scalar code: LLVM does not vectorise these loops (checked in the assembly; unrolling the 16
+Measured (``benchmarks/solver.py``, 2 shared cores, float32, one run): 50 ms / iteration at
+640x480 and 0.68 s at 2048x2048, 6.1x and 13.7x faster than the stacked-neighbour PyTorch
+baseline (``benchmarks/baseline_stacked.py``) with 1/25 and 1/23 of its peak memory; ~30x above
+the memory-bandwidth floor, i.e. compute bound in scalar code: LLVM does not vectorise these loops (checked in the assembly; unrolling the 16
 neighbours with constant offsets gave only 1.5x). ``error_model="numpy"`` drops numba's
 zero-division checks: every division here is guarded already.
 
@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import warnings
 from typing import Sequence
 
@@ -56,6 +57,10 @@ try:  # numba is a dependency, but keep the package importable where its build i
     from numba import njit, prange
 
     HAVE_NUMBA = True
+    if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
+        # measured on the dev machine: numba's OpenMP layer ran prange loops on one thread
+        # (CPU time = wall time with 2 threads); the workqueue layer uses both cores (1.7x)
+        numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
 except Exception:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
     numba = None
@@ -360,8 +365,14 @@ def compact_affinity(image: np.ndarray, offsets: Sequence[int], sigma_spatial: f
     image = np.ascontiguousarray(image)
     offs = np.array([int(o) for o in offsets], np.int64)
     out = np.empty((2 * len(offs),) + image.shape[1:], dtype=dtype)
-    _affinity_nb(image, offs, float(sigma_spatial), float(sigma_color), float(max_color_exponent), out)
+    with _LAUNCH:
+        _affinity_nb(image, offs, float(sigma_spatial), float(sigma_color), float(max_color_exponent), out)
     return out
+
+
+#: the workqueue threading layer must not be entered by two threads at once (it aborts the
+#: process): kernel launches from threaded callers (e.g. dask threads) take turns
+_LAUNCH = threading.Lock()
 
 
 def _require_numba() -> None:
@@ -416,13 +427,15 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
         cd_next = np.empty_like(cd)
         for _ in range(iterations):
             ad, ac = (d, cd) if anchor == "current" else (d0, cd0)
-            _d_nb(d, n, cd, cn, ad, ac, aff, ch, at_j, dys, dxs, kinv, float(alpha), float(decay), PLANE_EPS,
-                  MAX_DEPTH_RATIO, CONF_EPS, d_next, cd_next)
+            with _LAUNCH:
+                _d_nb(d, n, cd, cn, ad, ac, aff, ch, at_j, dys, dxs, kinv, float(alpha), float(decay), PLANE_EPS,
+                      MAX_DEPTH_RATIO, CONF_EPS, d_next, cd_next)
             d, d_next = d_next, d
             cd, cd_next = cd_next, cd
             an, anc = (n, cn) if anchor == "current" else (n0, cn0)
-            _n_nb(d, cd, n, cn, an, anc, aff, ch, at_j, dys, dxs, kinv, f, float(alpha), float(decay),
-                  SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS)
+            with _LAUNCH:
+                _n_nb(d, cd, n, cn, an, anc, aff, ch, at_j, dys, dxs, kinv, f, float(alpha), float(decay),
+                      SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS)
         del d_next, cd_next
         outs_d.append(torch.from_numpy(d))
         outs_n.append(torch.from_numpy(n))
