@@ -85,7 +85,7 @@ def tum(data: Path) -> list[str]:
     image = cv2.cvtColor(cv2.imread(str(frame / "color.png")), cv2.COLOR_BGR2RGB).astype(np.float32)
     depth = cv2.imread(str(frame / "depth.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 5000.0
     rows = []
-    for seed in (0, 1, 2):
+    for seed in (0, 1, 2, 3):
         hide = hide_blobs(depth > 0, 0.3, seed)
         given = np.where(hide, 0, depth).astype(np.float32)
         t = time.perf_counter()
