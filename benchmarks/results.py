@@ -27,7 +27,7 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from idnrefine.demo.planes import four_planes  # noqa: E402
+from idnrefine.demo.planes import corrupt, four_planes  # noqa: E402
 from idnrefine.solver import solve  # noqa: E402
 
 
@@ -42,14 +42,7 @@ def _angle(a, b):
 
 def four_planes_noise() -> list[str]:
     image, K, depth, normal, labels = four_planes(200)
-    rng = np.random.default_rng(1)
-    mask = rng.random(depth.shape) < 0.95
-    d = depth.copy()
-    d[mask] = rng.uniform(depth.min() * 0.5, depth.max() * 1.5, mask.sum())
-    n = normal.copy()
-    rn = rng.normal(size=(mask.sum(), 3))
-    rn[:, 2] = -np.abs(rn[:, 2])
-    n[mask] = rn / np.linalg.norm(rn, axis=1, keepdims=True)
+    d, n, mask = corrupt(depth, normal, 0.95, seed=1)
     conf = np.where(mask, 0.05, 1.0).astype(np.float32)
     rows = []
     for name, kw in [("paper (single scale)", dict(levels=1)), ("idnrefine default", {})]:

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from idnrefine.demo.planes import four_planes
+from idnrefine.demo.planes import corrupt, four_planes
 from idnrefine.geometry import neighbour_offsets
 from idnrefine.solver import bilateral_affinity, fast, solve
 from idnrefine.solver.solve import _solve_level, resolve_backend
@@ -19,14 +19,7 @@ LEVEL = dict(offsets=(1, 3, 5, 10), alpha=1.0, sigma_spatial=5.0, sigma_color=50
 def _noisy_planes(size=96, p=0.5, seed=1):
     """The four-planes scene with a share ``p`` of depths and normals replaced by noise (conf 0.05)."""
     image, K, depth, normal, _ = four_planes(size, f=float(size))
-    rng = np.random.default_rng(seed)
-    mask = rng.random(depth.shape) < p
-    d = depth.copy()
-    d[mask] = rng.uniform(depth.min() * 0.5, depth.max() * 1.5, mask.sum())
-    n = normal.copy()
-    rn = rng.normal(size=(mask.sum(), 3))
-    rn[:, 2] = -np.abs(rn[:, 2])
-    n[mask] = rn / np.linalg.norm(rn, axis=1, keepdims=True)
+    d, n, mask = corrupt(depth, normal, p, seed)
     conf = np.where(mask, 0.05, 1.0)
     return image, K, d, n, conf, conf.copy()
 

@@ -8,7 +8,7 @@ import torch
 
 from idnrefine.geometry import neighbour_offsets, shift
 from idnrefine.solver import bilateral_affinity, solve
-from idnrefine.demo.planes import four_planes, intrinsics, plane_maps
+from idnrefine.demo.planes import corrupt, four_planes, intrinsics, plane_maps
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -50,18 +50,6 @@ def test_exact_plane_fixed_point_float64_is_exact():
     assert np.abs(res.normal - n).max() < 1e-10
 
 
-def _corrupt(depth, normal, p, seed):
-    rng = np.random.default_rng(seed)
-    mask = rng.random(depth.shape) < p
-    d = depth.copy()
-    d[mask] = rng.uniform(depth.min() * 0.5, depth.max() * 1.5, mask.sum())
-    n = normal.copy()
-    rn = rng.normal(size=(mask.sum(), 3))
-    rn[:, 2] = -np.abs(rn[:, 2])
-    n[mask] = rn / np.linalg.norm(rn, axis=1, keepdims=True)
-    return d, n, mask
-
-
 @pytest.mark.parametrize("anchor", ["current", "initial"])
 def test_four_planes_95_percent_noise(anchor):
     """The paper's proof of concept: 95 % of depths and normals replaced by random values.
@@ -73,7 +61,7 @@ def test_four_planes_95_percent_noise(anchor):
     under 3 % of its initial error and under 0.01 absolute, corrupted normals under 5°.
     """
     image, K, depth, normal, labels = four_planes(200)
-    d, n, mask = _corrupt(depth, normal, 0.95, seed=1)
+    d, n, mask = corrupt(depth, normal, 0.95, seed=1)
     conf = np.where(mask, 0.05, 1.0).astype(np.float32)
     res = solve(d.astype(np.float32), n.astype(np.float32), image, K, conf, anchor=anchor)
     before = np.abs(d - depth) / depth
@@ -88,7 +76,7 @@ def test_four_planes_95_percent_noise(anchor):
 
 def test_single_scale_option_is_the_paper_solver_and_helps_less():
     image, K, depth, normal, labels = four_planes(200)
-    d, n, mask = _corrupt(depth, normal, 0.95, seed=1)
+    d, n, mask = corrupt(depth, normal, 0.95, seed=1)
     conf = np.where(mask, 0.05, 1.0).astype(np.float32)
     single = solve(d.astype(np.float32), n.astype(np.float32), image, K, conf, levels=1)
     assert single.levels == 1
@@ -161,7 +149,7 @@ def test_batch_of_two_with_different_K_equals_single_solves():
         K = intrinsics(h, w, f)
         K[0, 2] += 3 * i
         d, n = plane_maps(K, h, w, normal, 2.0 + i)
-        d, n, _ = _corrupt(d, n, 0.3, seed=i)
+        d, n, _ = corrupt(d, n, 0.3, seed=i)
         Ks.append(K), ds.append(d), ns.append(n), ims.append(np.full((h, w, 3), 100.0 + 50 * i))
     conf = np.full((h, w), 0.7, np.float32)
     batch = solve(torch.stack([_t(d)[0] for d in ds]), torch.stack([_t(n)[0] for n in ns]),
@@ -175,7 +163,7 @@ def test_batch_of_two_with_different_K_equals_single_solves():
 
 def test_scale_equivariance():
     image, K, depth, normal, _ = four_planes(100, f=100.0)
-    d, n, mask = _corrupt(depth, normal, 0.5, seed=2)
+    d, n, mask = corrupt(depth, normal, 0.5, seed=2)
     conf = np.where(mask, 0.1, 1.0)
     a = solve(d, n, image, K, conf)
     b = solve(d * 37.5, n, image, K, conf)
@@ -186,7 +174,7 @@ def test_scale_equivariance():
 
 def test_all_zero_confidence_changes_nothing():
     image, K, depth, normal, _ = four_planes(60, f=60.0)
-    d, n, _ = _corrupt(depth, normal, 0.5, seed=4)
+    d, n, _ = corrupt(depth, normal, 0.5, seed=4)
     res = solve(d.astype(np.float32), n.astype(np.float32), image, K, np.zeros(d.shape, np.float32))
     np.testing.assert_array_equal(res.depth, d.astype(np.float32))
     np.testing.assert_allclose(res.normal, n, atol=1e-6)
@@ -263,7 +251,7 @@ def test_affinity_is_edge_aware_and_never_denormal():
 
 def test_numpy_and_torch_entry_points_agree():
     image, K, depth, normal, _ = four_planes(64, f=64.0)
-    d, n, mask = _corrupt(depth, normal, 0.4, seed=5)
+    d, n, mask = corrupt(depth, normal, 0.4, seed=5)
     conf = np.where(mask, 0.1, 0.9).astype(np.float32)
     a = solve(d.astype(np.float32), n.astype(np.float32), image, K, conf)
     b = solve(_t(d), _t(n), _t(image), _t(K), _t(conf))

@@ -43,3 +43,20 @@ def four_planes(size: int = 200, f: float = 200.0, seed: int = 0):
         normal[m] = n[m]
     image = colours[labels] + rng.normal(0, 3, (size, size, 3))
     return image.clip(0, 255), K, depth, normal, labels
+
+
+def corrupt(depth: np.ndarray, normal: np.ndarray, p: float, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Replace a share ``p`` of depths and normals by random values (the paper's proof of concept).
+
+    Depths uniform in [0.5 min, 1.5 max], normals random facing the camera. Returns the corrupted
+    depth, normal and the bool mask of corrupted pixels.
+    """
+    rng = np.random.default_rng(seed)
+    mask = rng.random(depth.shape) < p
+    d = depth.copy()
+    d[mask] = rng.uniform(depth.min() * 0.5, depth.max() * 1.5, mask.sum())
+    n = normal.copy()
+    rn = rng.normal(size=(mask.sum(), 3))
+    rn[:, 2] = -np.abs(rn[:, 2])
+    n[mask] = rn / np.linalg.norm(rn, axis=1, keepdims=True)
+    return d, n, mask

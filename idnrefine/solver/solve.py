@@ -116,6 +116,26 @@ def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
     return "torch"
 
 
+def take_prior(d: Tensor, n: Tensor, cd: Tensor, cn: Tensor, img: Tensor, k: Tensor, prior: tuple,
+               sigma_color: float, prior_weight: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Hand a coarser level's solution ``prior = (d, n, c_d, c_n, image, K)`` to this level.
+
+    A pixel takes the prior's depth (confidence × ``prior_weight``) where its own depth confidence
+    is lower or it has no depth. Depth and normal priors are taken separately: an isolated sparse
+    point keeps its measured depth but takes the coarse plane's normal, which it could not fit.
+    """
+    pd, pn, pcd, pcn, pimg, pk = prior
+    ud, un, ucd, ucn = upsample_prior(pd, pn, pcd, pcn, pimg, pk, img, k, sigma_color, MAX_COLOR_EXPONENT)
+    ucd, ucn = prior_weight * ucd, prior_weight * ucn
+    take = (ud > 0) & ((ucd > cd) | (d <= 0))
+    d = torch.where(take, ud, d)
+    cd = torch.where(take, ucd, cd)
+    take_n = (ud > 0) & ((ucn > cn) | (d <= 0))
+    n = torch.where(take_n, un, n)
+    cn = torch.where(take_n, ucn, cn)
+    return d, n, cd, cn
+
+
 def _solve_level(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
                  iterations: int, offsets: Sequence[int], alpha: float, sigma_spatial: float,
                  sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None,
@@ -206,17 +226,7 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
     for lvl in reversed(range(n_levels)):
         d, n, cd, cn, img, k, aff = pyramid[lvl]
         if prior is not None:
-            pd, pn, pcd, pcn, pimg, pk = prior
-            ud, un, ucd, ucn = upsample_prior(pd, pn, pcd, pcn, pimg, pk, img, k, sigma_color, MAX_COLOR_EXPONENT)
-            ucd, ucn = prior_weight * ucd, prior_weight * ucn
-            # depth and normal priors are taken separately: an isolated sparse point keeps its
-            # measured depth but takes the coarse plane's normal, which it could not fit itself
-            take = (ud > 0) & ((ucd > cd) | (d <= 0))
-            d = torch.where(take, ud, d)
-            cd = torch.where(take, ucd, cd)
-            take_n = (ud > 0) & ((ucn > cn) | (d <= 0))
-            n = torch.where(take_n, un, n)
-            cn = torch.where(take_n, ucn, cn)
+            d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight)
         d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, affinity=aff, **kw)
         prior = (d, n, cd, cn, img, k)
 

@@ -28,9 +28,9 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from idnrefine.solver.affinity import MAX_COLOR_EXPONENT
-from idnrefine.solver.pyramid import downsample, upsample_prior, want_coarser
-from idnrefine.solver.solve import SolveResult, _clean, _initial_normals, _solve_level, _to_tensor, resolve_backend
+from idnrefine.solver.pyramid import downsample, want_coarser
+from idnrefine.solver.solve import (SolveResult, _clean, _initial_normals, _solve_level, _to_tensor, resolve_backend,
+                                    take_prior)
 
 Tensor = torch.Tensor
 
@@ -110,20 +110,6 @@ def _estimate_normals_tiled(d, cd, img, K, offsets, sigma_spatial, sigma_color, 
     return n, cn
 
 
-def _take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight):
-    """The prior rule of ``solve_torch``, on one (crop of a) level."""
-    pd, pn, pcd, pcn, pimg, pk = prior
-    ud, un, ucd, ucn = upsample_prior(pd, pn, pcd, pcn, pimg, pk, img, k, sigma_color, MAX_COLOR_EXPONENT)
-    ucd, ucn = prior_weight * ucd, prior_weight * ucn
-    take = (ud > 0) & ((ucd > cd) | (d <= 0))
-    d = torch.where(take, ud, d)
-    cd = torch.where(take, ucd, cd)
-    take_n = (ud > 0) & ((ucn > cn) | (d <= 0))
-    n = torch.where(take_n, un, n)
-    cn = torch.where(take_n, ucn, cn)
-    return d, n, cd, cn
-
-
 def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: int = 10,
                 offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
                 sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
@@ -200,7 +186,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
         core = tile_size(tile_px, hal, hh, ww) if tile is None else (tile if max(hh, ww) > tile else None)
         if core is None:
             if prior is not None:
-                d, n, cd, cn = _take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight)
+                d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight)
             # the affinity is recomputed inside the level: the same values solve_torch passes
             d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, **kw)
         else:
@@ -214,7 +200,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
                     pd, pn, pcd, pcn, pimg, pk = prior
                     c0, c1, e0, e1 = a0 // 2, (a1 + 1) // 2, b0 // 2, (b1 + 1) // 2
                     cp = tuple(_crop(t, c0, c1, e0, e1) for t in (pd, pn, pcd, pcn, pimg)) + (_shift_K(pk, e0, c0),)
-                    td, tn, tcd, tcn = _take_prior(td, tn, tcd, tcn, timg, kc, cp, sigma_color, prior_weight)
+                    td, tn, tcd, tcn = take_prior(td, tn, tcd, tcn, timg, kc, cp, sigma_color, prior_weight)
                 rd, rn, rcd, rcn = _solve_level(td, tn, tcd, tcn, timg, kc, iterations=iterations, **kw)
                 sl = (..., slice(y0 - a0, y1 - a0), slice(x0 - b0, x1 - b0))
                 out_d[..., y0:y1, x0:x1] = rd[sl]
