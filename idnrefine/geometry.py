@@ -368,6 +368,7 @@ def normals_from_depth(depth: Tensor, K: Tensor, weight: Tensor | None = None,
     r = rays(K, *depth.shape[-2:])
     S = plane_fit_sums(d, r, K, w_i, offsets, affinity)
     n, ok = solve_slopes(S.s11, S.s12, S.s22, S.t1, S.t2, default_normal(depth), ray=r)
+    n = torch.where(valid, n, default_normal(depth))  # as documented: no depth, no fitted normal
     share = S.weight / torch.where(S.total > 0, S.total, torch.ones_like(S.total))
     quality = plane_fit_quality(n, S.s11, S.s12, S.s22, S.t1, S.t2, S.szz)
     support = torch.where(ok & valid, share * quality, torch.zeros_like(d))

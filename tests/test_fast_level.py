@@ -122,6 +122,35 @@ def test_compact_affinity_is_the_symmetric_half():
                 assert abs(full[k, y, x] - want) < 1e-14, (k, y, x)
 
 
+def test_normals_from_depth_kernel_matches_geometry():
+    """The kernel's fit mode is ``geometry.normals_from_depth`` with the bilateral affinity:
+    general K, holes, and valid pixels of weight 0 (their own weight must not matter). Exact in
+    float64. In float32 a few ill-conditioned fits (borders, the step) flip in both
+    implementations, so there the kernel must be no further from float64 than torch's float32."""
+    from idnrefine.geometry import normals_from_depth
+
+    image, K, depth, _, _, _ = _realish(3)
+    w = np.random.default_rng(3).uniform(0, 1, depth.shape) * (depth > 0)
+    w[::7, ::5] = 0.0
+    offsets = (1, 3, 5)
+    out = {}
+    for dtype in (torch.float64, torch.float32):
+        d, _, cd, _, img, Kt = _batch([(image, K, depth, np.zeros(depth.shape + (3,)), w, w)], dtype)
+        ref = normals_from_depth(d, Kt, weight=cd, offsets=offsets, affinity=bilateral_affinity(img, offsets, 5.0, 50.0))
+        n, s, aff = fast.normals_from_depth_numba(d, cd, img, Kt, offsets, 5.0, 50.0)
+        out[dtype] = [x.double() for x in (*ref, n, s)]
+        assert aff.offsets == offsets and aff.maps[0].shape == (2 * len(offsets),) + depth.shape
+    ref_n, ref_s, n, s = out[torch.float64]
+    assert float((n - ref_n).abs().max()) < 1e-10
+    assert float((s - ref_s).abs().max()) < 1e-10
+    assert float(ref_s.max()) > 0.5 and (ref_s == 0).any()  # both branches exercised
+    t_n, t_s, k_n, k_s = out[torch.float32]
+    for t, k, ref in ((t_n, k_n, ref_n), (t_s, k_s, ref_s)):
+        off_torch = int(((t - ref).abs().amax(1) > 1e-4).sum())
+        off_kernel = int(((k - ref).abs().amax(1) > 1e-4).sum())
+        assert off_kernel <= max(off_torch, 5) and off_kernel < 0.005 * depth.size
+
+
 @pytest.mark.parametrize("anchor", ["current", "initial"])
 def test_full_pyramid_solve_matches_torch(anchor):
     """Through ``solve()`` (pyramid, estimated normals) on sparse input. In float32 the torch path

@@ -36,7 +36,7 @@ import math
 import os
 import threading
 import warnings
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 import torch
@@ -115,32 +115,47 @@ def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alph
               ratio_max, conf_eps, out_d, out_cd):
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
 
-    Per row, neighbours outer and pixels inner: the inner loop streams contiguous memory without
-    bounds tests (each neighbour's valid x-range is cut in advance) and without branches (selects);
-    per-pixel sums live in row buffers that stay in L1. (Measured: LLVM still keeps this loop
-    scalar, ~9 ns per neighbour visit on the 2-core dev machine; the module docstring.)
+    Per row, neighbours outer and pixels inner: the inner loop streams contiguous 0-based row
+    slices without bounds tests (each neighbour's valid x-range is cut in advance) and without
+    branches (selects), so LLVM vectorises it; per-pixel sums live in row buffers that stay in L1.
+    The neighbour loop computes in the maps' dtype (like the torch reference); the per-pixel
+    prologue and epilogue in float64.
     """
     h, w = depth.shape
     nk = dys.shape[0]
-    ratio_min = 1.0 / ratio_max
+    dt = depth.dtype
+    # constants in the maps' dtype: a Python float would promote the float32 loop to float64
+    cst = np.empty(4, dt)
+    cst[0] = 0.0
+    cst[1] = -1.0
+    cst[2] = 1.0 / ratio_max
+    cst[3] = ratio_max
+    zero = cst[0]
+    minus_one = cst[1]
+    r_min = cst[2]
+    r_max = cst[3]
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
-        rx = np.empty(w)
-        ry = np.empty(w)
-        rz = np.empty(w)
-        lim = np.empty(w)
-        num = np.empty(w)
-        den = np.empty(w)
-        vouch = np.zeros(w)
-        total = np.zeros(w)
-        fb_num = np.zeros(w)
-        fb_den = np.zeros(w)
-        fb_vouch = np.zeros(w)
+        rx = np.empty(w, dt)
+        ry = np.empty(w, dt)
+        rz = np.empty(w, dt)
+        lim = np.empty(w, dt)
+        num = np.empty(w, dt)
+        den = np.empty(w, dt)
+        vouch = np.zeros(w, dt)
+        total = np.zeros(w, dt)
+        fb_num = np.zeros(w, dt)
+        fb_den = np.zeros(w, dt)
+        fb_vouch = np.zeros(w, dt)
+        step = np.empty(3, dt)
         for x in range(w):
-            rx[x] = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
-            ry[x] = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
-            rz[x] = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
-            lim[x] = -plane_eps * math.sqrt(max(rx[x] * rx[x] + ry[x] * ry[x] + rz[x] * rz[x], 1e-20))
+            qx = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
+            qy = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
+            qz = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
+            rx[x] = qx
+            ry[x] = qy
+            rz[x] = qz
+            lim[x] = -plane_eps * math.sqrt(max(qx * qx + qy * qy + qz * qz, 1e-20))
             a_c = alpha * np.float64(ac[y, x])
             num[x] = a_c * np.float64(ad[y, x])
             den[x] = a_c
@@ -156,92 +171,125 @@ def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alph
             ay = yj if aat[k] else y
             ao = dx if aat[k] else 0
             # ray of j as r_i + K^-1 (dx, dy, 0), like the reference
-            sx = kinv[0, 0] * dx + kinv[0, 1] * dy
-            sy = kinv[1, 0] * dx + kinv[1, 1] * dy
-            sz = kinv[2, 0] * dx + kinv[2, 1] * dy
-            for x in range(x0, x1):
-                xj = x + dx
-                a = np.float64(aff[c, ay, x + ao])
-                d_j = np.float64(depth[yj, xj])
-                nx = np.float64(normal[0, yj, xj])
-                ny = np.float64(normal[1, yj, xj])
-                nz = np.float64(normal[2, yj, xj])
-                c_dj = np.float64(cd[yj, xj])
-                pden = nx * rx[x] + ny * ry[x] + nz * rz[x]
-                pnum = nx * (rx[x] + sx) + ny * (ry[x] + sy) + nz * (rz[x] + sz)
-                front = pden < lim[x]
-                ratio = pnum / (pden if front else -1.0)
+            step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
+            step[1] = kinv[1, 0] * dx + kinv[1, 1] * dy
+            step[2] = kinv[2, 0] * dx + kinv[2, 1] * dy
+            sx = step[0]
+            sy = step[1]
+            sz = step[2]
+            # 0-based 1-D row slices: numba's negative-index wrap-around test on a signed
+            # ``x + dx`` is a branch per load that kept LLVM from vectorising (4.7x, measured)
+            j0 = x0 + dx
+            j1 = x1 + dx
+            A = aff[c, ay, x0 + ao:x1 + ao]
+            DJ = depth[yj, j0:j1]
+            NX = normal[0, yj, j0:j1]
+            NY = normal[1, yj, j0:j1]
+            NZ = normal[2, yj, j0:j1]
+            CD = cd[yj, j0:j1]
+            CN = cn[yj, j0:j1]
+            RX = rx[x0:x1]
+            RY = ry[x0:x1]
+            RZ = rz[x0:x1]
+            LIM = lim[x0:x1]
+            NUM = num[x0:x1]
+            DEN = den[x0:x1]
+            VO = vouch[x0:x1]
+            FN = fb_num[x0:x1]
+            FD = fb_den[x0:x1]
+            FV = fb_vouch[x0:x1]
+            TO = total[x0:x1]
+            for i in range(x1 - x0):
+                a = A[i]
+                d_j = DJ[i]
+                nx = NX[i]
+                ny = NY[i]
+                nz = NZ[i]
+                c_dj = CD[i]
+                pden = nx * RX[i] + ny * RY[i] + nz * RZ[i]
+                pnum = nx * (RX[i] + sx) + ny * (RY[i] + sy) + nz * (RZ[i] + sz)
+                front = pden < LIM[i]
+                ratio = pnum / (pden if front else minus_one)
                 # the range test also rejects inf and NaN, i.e. it is the reference's isfinite too;
                 # bitwise & (no short circuit) keeps the loop free of branches
-                has_j = d_j > 0.0
-                ok = front & (ratio > ratio_min) & (ratio < ratio_max) & has_j
-                cw = c_dj * np.float64(cn[yj, xj]) * a
-                wv = cw if ok else 0.0
-                fb = cw if (has_j & (ok ^ True)) else 0.0
+                has_j = d_j > zero
+                ok = front & (ratio > r_min) & (ratio < r_max) & has_j
+                cw = c_dj * CN[i] * a
+                wv = cw if ok else zero
+                fb = cw if (has_j & (ok ^ True)) else zero
                 ca = c_dj * a
-                num[x] += wv * (d_j * ratio)
-                den[x] += wv
-                vouch[x] += ca if wv > 0.0 else 0.0
-                fb_num[x] += fb * d_j
-                fb_den[x] += fb
-                fb_vouch[x] += ca if fb > 0.0 else 0.0
-                total[x] += a
+                NUM[i] += wv * (d_j * ratio)
+                DEN[i] += wv
+                VO[i] += ca if wv > zero else zero
+                FN[i] += fb * d_j
+                FD[i] += fb
+                FV[i] += ca if fb > zero else zero
+                TO[i] += a
+        # epilogue without branches (selects; a discarded division by 0 is harmless under
+        # error_model="numpy"), so that it vectorises too
         for x in range(w):
             d_i = np.float64(depth[y, x])
-            has = den[x] > 0.0
-            new = num[x] / den[x] if has else d_i
-            v = vouch[x]
-            if (not has) and d_i <= 0.0 and fb_den[x] > 0.0:
-                new = fb_num[x] / fb_den[x]
-                v = 0.1 * fb_vouch[x]
-            sup = v / total[x] if total[x] > 0.0 else 0.0
+            dn = np.float64(den[x])
+            fd = np.float64(fb_den[x])
+            tt = np.float64(total[x])
+            has = dn > 0.0
+            use_fb = (has ^ True) & (d_i <= 0.0) & (fd > 0.0)
+            new = np.float64(num[x]) / (dn if has else 1.0) if has else d_i
+            new = np.float64(fb_num[x]) / (fd if use_fb else 1.0) if use_fb else new
+            v = 0.1 * np.float64(fb_vouch[x]) if use_fb else np.float64(vouch[x])
+            sup = v / (tt if tt > 0.0 else 1.0) if tt > 0.0 else 0.0
             sup = decay * min(max(sup, 0.0), 1.0)
             c_i = np.float64(cd[y, x])
             # store first, then test the stored value: has_depth is "depth > 0" of the map
             out_d[y, x] = new
-            if out_d[y, x] > 0:
-                out_cd[y, x] = max(c_i, max(sup, conf_eps)) if sup > 0.0 else c_i
-            else:
-                out_cd[y, x] = 0.0
+            kept = max(c_i, max(sup, conf_eps)) if sup > 0.0 else c_i
+            out_cd[y, x] = kept if out_d[y, x] > 0 else 0.0
 
 
 def _slopes(nx, ny, nz, limit):
     """``geometry.normal_to_slopes`` for one normal."""
-    if abs(nz) <= 1e-6:
-        nz = -1e-6 if nz < 0 else 1e-6
-    a = min(max(-nx / nz, -limit), limit)
-    b = min(max(-ny / nz, -limit), limit)
-    return a, b
+    nz = (-1e-6 if nz < 0 else 1e-6) if abs(nz) <= 1e-6 else nz
+    r = -1.0 / nz
+    return min(max(nx * r, -limit), limit), min(max(ny * r, -limit), limit)
 
 
 def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, focal, alpha, decay,
-              limit, rel_eps, fit_spread, conf_eps):
+              limit, rel_eps, fit_spread, conf_eps, fit):
     """One N-step + ``_evolve`` of conf_n on the new depth; ``normal`` and ``cn`` in place.
 
-    Loop structure as :func:`_d_kernel`: the weighted moment sums of the plane fit in row buffers.
+    ``fit=True`` is ``geometry.normals_from_depth`` instead (no data term, the pixel's own weight
+    ignored, ``normal`` holding the fallback): ``cn`` becomes the fit's support.
+
+    Loop structure as :func:`_d_kernel`: the weighted moment sums of the plane fit in row buffers
+    (maps' dtype), the 2x2 solve per pixel in float64 and without branches.
     """
     h, w = depth.shape
     nk = dys.shape[0]
+    dt = depth.dtype
     for y_ in prange(h):
         y = np.int64(y_)
-        px = np.empty(w)
-        py = np.empty(w)
-        pz = np.empty(w)
-        scale = np.empty(w)
-        s11 = np.zeros(w)
-        s12 = np.zeros(w)
-        s22 = np.zeros(w)
-        t1 = np.zeros(w)
-        t2 = np.zeros(w)
-        szz = np.zeros(w)
-        sw = np.zeros(w)
-        total = np.zeros(w)
+        rx = np.empty(w, dt)
+        ry = np.empty(w, dt)
+        rz = np.empty(w, dt)
+        scale = np.empty(w, dt)
+        dscale = np.empty(w, dt)
+        s11 = np.zeros(w, dt)
+        s12 = np.zeros(w, dt)
+        s22 = np.zeros(w, dt)
+        t1 = np.zeros(w, dt)
+        t2 = np.zeros(w, dt)
+        szz = np.zeros(w, dt)
+        sw = np.zeros(w, dt)
+        total = np.zeros(w, dt)
+        step = np.empty(3, dt)
         for x in range(w):
             d_i = np.float64(depth[y, x])
-            px[x] = d_i * (kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2])
-            py[x] = d_i * (kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2])
-            pz[x] = d_i * (kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2])
-            scale[x] = focal / (d_i if d_i > 0.0 else 1.0)
+            rx[x] = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
+            ry[x] = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
+            rz[x] = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
+            sc = focal / (d_i if d_i > 0.0 else 1.0)
+            scale[x] = sc
+            dscale[x] = d_i * sc  # focal, or 0 without depth
         for k in range(nk):
             dy = dys[k]
             dx = dxs[k]
@@ -253,74 +301,132 @@ def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, foc
             c = ach[k]
             ay = yj if aat[k] else y
             ao = dx if aat[k] else 0
-            qx = kinv[0, 1] * yj + kinv[0, 2]
-            qy = kinv[1, 1] * yj + kinv[1, 2]
-            qz = kinv[2, 1] * yj + kinv[2, 2]
-            for x in range(x0, x1):
-                xj = x + dx
-                a = np.float64(aff[c, ay, x + ao])
-                wk = np.float64(cd[yj, xj]) * a
-                d_j = np.float64(depth[yj, xj])
-                sc = scale[x]
-                dp = (d_j * (kinv[0, 0] * xj + qx) - px[x]) * sc
-                dq = (d_j * (kinv[1, 0] * xj + qy) - py[x]) * sc
-                dz = (d_j * (kinv[2, 0] * xj + qz) - pz[x]) * sc
-                s11[x] += wk * dp * dp
-                s12[x] += wk * dp * dq
-                s22[x] += wk * dq * dq
-                t1[x] += wk * dp * dz
-                t2[x] += wk * dq * dz
-                szz[x] += wk * dz * dz
-                sw[x] += wk
-                total[x] += a
+            j0 = x0 + dx
+            j1 = x1 + dx
+            # r_j - r_i = K^-1 (dx, dy, 0)
+            step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
+            step[1] = kinv[1, 0] * dx + kinv[1, 1] * dy
+            step[2] = kinv[2, 0] * dx + kinv[2, 1] * dy
+            sx = step[0]
+            sy = step[1]
+            sz = step[2]
+            A = aff[c, ay, x0 + ao:x1 + ao]
+            DJ = depth[yj, j0:j1]
+            DI = depth[y, x0:x1]
+            CD = cd[yj, j0:j1]
+            RX = rx[x0:x1]
+            RY = ry[x0:x1]
+            RZ = rz[x0:x1]
+            SC = scale[x0:x1]
+            DS = dscale[x0:x1]
+            S11 = s11[x0:x1]
+            S12 = s12[x0:x1]
+            S22 = s22[x0:x1]
+            T1 = t1[x0:x1]
+            T2 = t2[x0:x1]
+            SZZ = szz[x0:x1]
+            SW = sw[x0:x1]
+            TO = total[x0:x1]
+            for i in range(x1 - x0):
+                a = A[i]
+                wk = CD[i] * a
+                # P_j - P_i = (d_j - d_i) r_j + d_i (r_j - r_i): no cancellation of two nearly
+                # equal points, which in float32 cost ~5e-5 relative at f ~ 500 px
+                e = (DJ[i] - DI[i]) * SC[i]
+                g = DS[i]
+                dp = e * (RX[i] + sx) + g * sx
+                dq = e * (RY[i] + sy) + g * sy
+                dz = e * (RZ[i] + sz) + g * sz
+                S11[i] += wk * dp * dp
+                S12[i] += wk * dp * dq
+                S22[i] += wk * dq * dq
+                T1[i] += wk * dp * dz
+                T2[i] += wk * dq * dz
+                SZZ[i] += wk * dz * dz
+                SW[i] += wk
+                TO[i] += a
+        # epilogue: 0-based row slices in, row buffers out (copied back below), selects instead of
+        # branches and reciprocals instead of repeated divisions: it vectorises (20.9 -> 8.1 ms for
+        # the whole N-step at 640x480, one thread). With anchor="current" ``an`` IS ``normal``: every
+        # pixel reads its prior before the copy-back, as in the reference.
+        N0 = normal[0, y]
+        N1 = normal[1, y]
+        N2 = normal[2, y]
+        AN0 = an[0, y]
+        AN1 = an[1, y]
+        AN2 = an[2, y]
+        ANC = anc[y]
+        CDR = cd[y]
+        DR = depth[y]
+        CNR = cn[y]
+        o0 = np.empty(w, dt)
+        o1 = np.empty(w, dt)
+        o2 = np.empty(w, dt)
+        oc = np.empty(w, dt)
+        k00 = kinv[0, 0]
+        k10 = kinv[1, 0]
+        k20 = kinv[2, 0]
+        c0 = kinv[0, 1] * y + kinv[0, 2]
+        c1 = kinv[1, 1] * y + kinv[1, 2]
+        c2 = kinv[2, 1] * y + kinv[2, 2]
         for x in range(w):
-            d_i = np.float64(depth[y, x])
+            d_i = np.float64(DR[x])
             valid = d_i > 0.0
-            rx = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
-            ry = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
-            rz = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
-            a_hat, b_hat = _slopes(np.float64(an[0, y, x]), np.float64(an[1, y, x]), np.float64(an[2, y, x]), limit)
-            prior = alpha * np.float64(anc[y, x])
-            ci = np.float64(cd[y, x]) if valid else 0.0
-            # geometry.solve_slopes: normalise, then the 2x2 solve, else keep the old normal
-            a11 = prior + ci * s11[x]
-            a12 = ci * s12[x]
-            a22 = prior + ci * s22[x]
-            b1 = prior * a_hat + ci * t1[x]
-            b2 = prior * b_hat + ci * t2[x]
+            fx = np.float64(x)
+            ux = k00 * fx + c0
+            uy = k10 * fx + c1
+            uz = k20 * fx + c2
+            m11 = np.float64(s11[x])
+            m12 = np.float64(s12[x])
+            m22 = np.float64(s22[x])
+            m1 = np.float64(t1[x])
+            m2 = np.float64(t2[x])
+            mzz = np.float64(szz[x])
+            a_hat, b_hat = _slopes(np.float64(AN0[x]), np.float64(AN1[x]), np.float64(AN2[x]), limit)
+            prior = alpha * np.float64(ANC[x])
+            ci = (1.0 if fit else np.float64(CDR[x])) if valid else 0.0
+            a11 = prior + ci * m11
+            a12 = ci * m12
+            a22 = prior + ci * m22
+            b1 = prior * a_hat + ci * m1
+            b2 = prior * b_hat + ci * m2
             s = a11 + a22
-            if valid and s > 0.0 and math.isfinite(s):
-                a11 /= s
-                a12 /= s
-                a22 /= s
-                b1 /= s
-                b2 /= s
-                det = a11 * a22 - a12 * a12
-                if det > rel_eps and math.isfinite(det):
-                    sa = min(max((a22 * b1 - a12 * b2) / det, -limit), limit)
-                    sb = min(max((a11 * b2 - a12 * b1) / det, -limit), limit)
-                    inv = 1.0 / math.sqrt(sa * sa + sb * sb + 1.0)
-                    nnx, nny, nnz = sa * inv, sb * inv, -inv
-                    if nnx * rx + nny * ry + nnz * rz > 0.0:  # orient_to_camera
-                        nnx, nny, nnz = -nnx, -nny, -nnz
-                    normal[0, y, x] = nnx
-                    normal[1, y, x] = nny
-                    normal[2, y, x] = nnz
-            # plane_fit_quality of the stored (dtype-rounded) normal
-            qa, qb = _slopes(np.float64(normal[0, y, x]), np.float64(normal[1, y, x]), np.float64(normal[2, y, x]),
-                             limit)
-            res = (qa * qa * s11[x] + 2 * qa * qb * s12[x] + qb * qb * s22[x] - 2 * qa * t1[x] - 2 * qb * t2[x]
-                   + szz[x])
-            spread = s11[x] + s22[x]
-            q = 1.0 / (1.0 + (max(res, 0.0) / spread) / fit_spread) if spread > 0.0 else 0.0
-            mean_j = sw[x] / total[x] if total[x] > 0.0 else 0.0
+            good = valid & (s > 0.0) & (abs(s) < math.inf)
+            r = 1.0 / (s if good else 1.0)
+            a11 *= r
+            a12 *= r
+            a22 *= r
+            b1 *= r
+            b2 *= r
+            det = a11 * a22 - a12 * a12
+            good = good & (det > rel_eps) & (abs(det) < math.inf)
+            rd = 1.0 / (det if good else 1.0)
+            sa = min(max((a22 * b1 - a12 * b2) * rd, -limit), limit)
+            sb = min(max((a11 * b2 - a12 * b1) * rd, -limit), limit)
+            inv = 1.0 / math.sqrt(sa * sa + sb * sb + 1.0)
+            flip = (sa * ux + sb * uy - uz) > 0.0  # orient_to_camera
+            inv = -inv if flip else inv
+            v0 = sa * inv if good else np.float64(N0[x])
+            v1 = sb * inv if good else np.float64(N1[x])
+            v2 = -inv if good else np.float64(N2[x])
+            o0[x] = v0
+            o1[x] = v1
+            o2[x] = v2
+            qa, qb = _slopes(np.float64(o0[x]), np.float64(o1[x]), np.float64(o2[x]), limit)
+            res = qa * qa * m11 + 2 * qa * qb * m12 + qb * qb * m22 - 2 * qa * m1 - 2 * qb * m2 + mzz
+            spread = m11 + m22
+            q = 1.0 / (1.0 + max(res, 0.0) / ((spread if spread > 0.0 else 1.0) * fit_spread)) if spread > 0.0 else 0.0
+            tt = np.float64(total[x])
+            mean_j = np.float64(sw[x]) / (tt if tt > 0.0 else 1.0) if tt > 0.0 else 0.0
             sup = decay * min(max(min(ci, mean_j) * q, 0.0), 1.0)
-            c_i = np.float64(cn[y, x])
-            if valid:
-                cn[y, x] = max(c_i, max(sup, conf_eps)) if sup > 0.0 else c_i
-            else:
-                cn[y, x] = 0.0
-
+            c_i = np.float64(CNR[x])
+            kept = max(c_i, max(sup, conf_eps)) if sup > 0.0 else c_i
+            support = min(max(mean_j * q, 0.0), 1.0) if good else 0.0
+            oc[x] = support if fit else (kept if valid else 0.0)
+        N0[:] = o0
+        N1[:] = o1
+        N2[:] = o2
+        CNR[:] = oc
 
 if HAVE_NUMBA:
     _slopes = njit(cache=True, inline="always", error_model="numpy")(_slopes)
@@ -386,6 +492,52 @@ def set_threads(n: int) -> None:
         numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
 
 
+class CompactAffinity(NamedTuple):
+    """The compact affinity of one pyramid level (:func:`compact_affinity`), one array per batch item."""
+
+    maps: list
+    offsets: tuple
+
+
+def _batch_arrays(t: Tensor, np_dtype) -> list[np.ndarray]:
+    return [np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False)) for i in range(t.shape[0])]
+
+
+def normals_from_depth_numba(depth: Tensor, weight: Tensor, image: Tensor, K: Tensor, offsets: Sequence[int],
+                             sigma_spatial: float, sigma_color: float) -> tuple[Tensor, Tensor, CompactAffinity]:
+    """``geometry.normals_from_depth(depth, K, weight, offsets, bilateral_affinity(image, ...))`` (CPU, no grad).
+
+    Args:
+        depth, weight: ``(B, 1, H, W)`` (depth 0 where missing); image ``(B, 3, H, W)``; K ``(B, 3, 3)``.
+    Returns:
+        normal ``(B, 3, H, W)``, support ``(B, 1, H, W)`` and the level's :class:`CompactAffinity`,
+        which :func:`solve_level_numba` reuses.
+    """
+    _require_numba()
+    np_dtype = np.float64 if depth.dtype == torch.float64 else np.float32
+    kinv_t = torch.linalg.inv(K.double())
+    focal = torch.sqrt(K[:, 0, 0] * K[:, 1, 1])
+    dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
+    maps, normals, supports = [], [], []
+    for i, (d, wt, img) in enumerate(zip(_batch_arrays(depth[:, 0], np_dtype), _batch_arrays(weight[:, 0], np_dtype),
+                                         _batch_arrays(image, np_dtype))):
+        aff = compact_affinity(img, offsets, sigma_spatial, sigma_color, dtype=np_dtype)
+        wt = np.where(d > 0, wt, 0).astype(np_dtype)
+        n = np.zeros((3,) + d.shape, np_dtype)
+        n[2] = -1.0  # the fallback where the fit is singular
+        sup = np.zeros_like(d)
+        kinv = kinv_t[i].detach().cpu().numpy().astype(np.float64)
+        with _LAUNCH:
+            _n_nb(d, wt, n, sup, n, sup, aff, ch, at_j, dys, dxs, kinv, float(focal[i]), 0.0, 1.0,
+                  SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, True)
+        maps.append(aff)
+        normals.append(torch.from_numpy(n))
+        supports.append(torch.from_numpy(sup))
+    dev = depth.device
+    return (torch.stack(normals).to(dev), torch.stack(supports)[:, None].to(dev),
+            CompactAffinity(maps, tuple(int(o) for o in offsets)))
+
+
 def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
                       iterations: int, offsets: Sequence[int], alpha: float, sigma_spatial: float,
                       sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None
@@ -394,15 +546,15 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
 
     Args:
         depth, conf_d, conf_n: ``(B, 1, H, W)``; normal, image ``(B, 3, H, W)``; K ``(B, 3, 3)``;
-        affinity: optional ``(B, 4 len(offsets), H, W)`` full affinity (reused when the caller has
-            it); else the compact half is computed here.
+        affinity: optional ``(B, 4 len(offsets), H, W)`` full affinity or a :class:`CompactAffinity`
+            (reused when the caller has it); else the compact half is computed here.
     Returns:
         depth, normal, conf_d, conf_n like the inputs (new tensors; inputs are not modified).
     """
     _require_numba()
     b, _, h, w = depth.shape
     np_dtype = np.float64 if depth.dtype == torch.float64 else np.float32
-    kinv_t = torch.linalg.inv(K)  # in the maps' dtype, like geometry.rays
+    kinv_t = torch.linalg.inv(K.double())  # float64: tiles (shifted K) get the same rays to the last bit
     focal = torch.sqrt(K[:, 0, 0] * K[:, 1, 1])
     outs_d, outs_n, outs_cd, outs_cn = [], [], [], []
     for i in range(b):
@@ -413,7 +565,12 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
         cd = arr(conf_d[:, 0]).copy()
         n = arr(normal).copy()
         cn = arr(conf_n[:, 0]).copy()
-        if affinity is not None:
+        if isinstance(affinity, CompactAffinity):
+            if tuple(int(o) for o in offsets) != affinity.offsets:
+                raise ValueError(f"affinity made for offsets {affinity.offsets}, not {tuple(offsets)}")
+            aff = affinity.maps[i].astype(np_dtype, copy=False)
+            dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
+        elif affinity is not None:
             aff = arr(affinity)
             dys, dxs, ch, at_j = neighbour_table(offsets, compact=False)
         else:
@@ -435,7 +592,7 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
             an, anc = (n, cn) if anchor == "current" else (n0, cn0)
             with _LAUNCH:
                 _n_nb(d, cd, n, cn, an, anc, aff, ch, at_j, dys, dxs, kinv, f, float(alpha), float(decay),
-                      SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS)
+                      SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, False)
         del d_next, cd_next
         outs_d.append(torch.from_numpy(d))
         outs_n.append(torch.from_numpy(n))

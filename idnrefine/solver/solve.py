@@ -167,7 +167,12 @@ def _solve_level(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, 
 
 
 def _initial_normals(depth: Tensor, conf_d: Tensor, image: Tensor, K: Tensor, offsets: Sequence[int],
-                     sigma_spatial: float, sigma_color: float) -> tuple[Tensor, Tensor, Tensor]:
+                     sigma_spatial: float, sigma_color: float, backend: str = "torch") -> tuple[Tensor, Tensor, Any]:
+    if backend == "numba":  # same fit in the fused kernel; its compact affinity is reused by the level
+        from idnrefine.solver import fast
+
+        n, support, aff = fast.normals_from_depth_numba(depth, conf_d, image, K, offsets, sigma_spatial, sigma_color)
+        return n, conf_d * support, aff
     aff = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
     n, support = normals_from_depth(depth, K, weight=conf_d, offsets=offsets, affinity=aff)
     return n, conf_d * support, aff
@@ -207,7 +212,7 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
     while True:
         aff = None
         if estimate:
-            n, cn, aff = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color)
+            n, cn, aff = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color, backend)
         pyramid.append((d, n, cd, cn, img, k, aff))
         hh, ww = d.shape[-2:]
         if levels is not None:

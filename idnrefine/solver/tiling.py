@@ -96,7 +96,7 @@ def _crop(t: Tensor, y0: int, y1: int, x0: int, x1: int) -> Tensor:
     return t[..., y0:y1, x0:x1].contiguous()
 
 
-def _estimate_normals_tiled(d, cd, img, K, offsets, sigma_spatial, sigma_color, core, o):
+def _estimate_normals_tiled(d, cd, img, K, offsets, sigma_spatial, sigma_color, core, o, backend="torch"):
     """``solve._initial_normals`` tile by tile (radius ``o``): normals, their confidence."""
     h, w = d.shape[-2:]
     n = torch.empty(d.shape[0], 3, h, w, dtype=d.dtype)
@@ -104,7 +104,7 @@ def _estimate_normals_tiled(d, cd, img, K, offsets, sigma_spatial, sigma_color, 
     for y0, y1, x0, x1 in _tiles(h, w, core):
         a0, a1, b0, b1 = max(0, y0 - o), min(h, y1 + o), max(0, x0 - o), min(w, x1 + o)
         nn, cc, _ = _initial_normals(_crop(d, a0, a1, b0, b1), _crop(cd, a0, a1, b0, b1), _crop(img, a0, a1, b0, b1),
-                                     _shift_K(K, b0, a0), offsets, sigma_spatial, sigma_color)
+                                     _shift_K(K, b0, a0), offsets, sigma_spatial, sigma_color, backend)
         n[..., y0:y1, x0:x1] = nn[..., y0 - a0:y1 - a0, x0 - b0:x1 - b0]
         cn[..., y0:y1, x0:x1] = cc[..., y0 - a0:y1 - a0, x0 - b0:x1 - b0]
     return n, cn
@@ -163,9 +163,10 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
         if estimate:
             core = tile_size(tile_px, o + 2, hh, ww) if tile is None else (tile if max(hh, ww) > tile else None)
             if core is None:
-                n, cn, _ = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color)
+                n, cn, _ = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color, backend)
             else:
-                n, cn = _estimate_normals_tiled(d, cd, img, k, offsets, sigma_spatial, sigma_color, core, o + 2)
+                n, cn = _estimate_normals_tiled(d, cd, img, k, offsets, sigma_spatial, sigma_color, core, o + 2,
+                                                 backend)
         pyramid.append((d, n, cd, cn, img, k))
         if levels is not None:
             more = len(pyramid) < max(1, int(levels)) and max(hh, ww) > 1
