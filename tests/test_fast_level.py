@@ -106,6 +106,23 @@ def test_level_reuses_a_given_full_affinity_and_leaves_inputs_alone():
         assert torch.equal(x, c)
 
 
+def test_vectorisable_exp_is_exp():
+    from numba import njit
+
+    @njit
+    def many(y):
+        out = np.empty_like(y)
+        for i in range(y.size):
+            out[i] = fast._exp(y[i])
+        return out
+
+    y = -np.concatenate([np.linspace(0, 40, 20001), np.random.default_rng(0).uniform(0, 700, 20000)])
+    e, ref = many(y), np.exp(y)
+    assert float((np.abs(e - ref) / ref).max()) < 1e-13
+    assert float((np.abs(e - ref) / ref)[y > -40].max()) < 1e-14
+    assert many(np.array([-701.0, -1e6, -np.inf])).tolist() == [0.0, 0.0, 0.0]
+
+
 def test_compact_affinity_is_the_symmetric_half():
     image = 255 * torch.rand(1, 3, 23, 31, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     offsets = (1, 3, 5, 10)
@@ -149,6 +166,49 @@ def test_normals_from_depth_kernel_matches_geometry():
         off_torch = int(((t - ref).abs().amax(1) > 1e-4).sum())
         off_kernel = int(((k - ref).abs().amax(1) > 1e-4).sum())
         assert off_kernel <= max(off_torch, 5) and off_kernel < 0.005 * depth.size
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-10), (torch.float32, 2e-5)])
+def test_upsample_prior_kernel_matches_pyramid(dtype, tol):
+    """Odd fine size (35x47 from 18x24), general K, coarse holes and zero confidences."""
+    from idnrefine.geometry import scale_intrinsics
+    from idnrefine.solver.pyramid import upsample_prior
+
+    image, K, depth, n, cd, cn = _realish(4)
+    d, n, cd, cn, img, Kt = _batch([(image[:35, :47], K, depth[:35, :47], n[:35, :47], cd[:35, :47],
+                                     cn[:35, :47])], dtype)
+    g = torch.Generator().manual_seed(0)
+    dc = 3 + torch.rand(1, 1, 18, 24, generator=g, dtype=dtype)
+    dc[torch.rand(dc.shape, generator=g) < 0.2] = 0
+    nc = torch.nn.functional.normalize(torch.randn(1, 3, 18, 24, generator=g, dtype=dtype)
+                                       + torch.tensor([0, 0, -2.0], dtype=dtype).view(1, 3, 1, 1), dim=1)
+    cdc = torch.rand(1, 1, 18, 24, generator=g, dtype=dtype) * (dc > 0)
+    cnc = torch.rand(1, 1, 18, 24, generator=g, dtype=dtype) * (torch.rand(dc.shape, generator=g) > 0.2)
+    imgc = 255 * torch.rand(1, 3, 18, 24, generator=g, dtype=dtype)
+    kc = scale_intrinsics(Kt, 0.5)
+    ref = upsample_prior(dc, nc, cdc, cnc, imgc, kc, img, Kt, 50.0, 20.0)
+    out = fast.upsample_prior_numba(dc, nc, cdc, cnc, imgc, kc, img, Kt, 50.0, 20.0)
+    for r, o in zip(ref, out):
+        assert r.shape == o.shape and o.dtype == dtype
+        assert float((r - o).abs().max()) < tol * max(1.0, float(r.abs().max()))
+    assert (ref[0] == 0).any() and (ref[0] > 0).mean(dtype=torch.float64) > 0.5
+
+
+@pytest.mark.parametrize("dtype,tol", [(torch.float64, 1e-12), (torch.float32, 1e-5)])
+def test_downsample_kernel_matches_pyramid(dtype, tol):
+    """Odd size (35x47), holes, zero confidences (no weight in a block), general K."""
+    from idnrefine.solver.pyramid import downsample
+
+    image, K, depth, n, cd, cn = _realish(6)
+    d, n, cd, cn, img, Kt = _batch([(image[:35, :47], K, depth[:35, :47], n[:35, :47], cd[:35, :47],
+                                     cn[:35, :47])], dtype)
+    cn[..., :4, :6] = 0  # whole 2x2 blocks without normal weight
+    ref = downsample(d, n, cd, cn, img, Kt)
+    out = fast.downsample_numba(d, n, cd, cn, img, Kt)
+    for r, o in zip(ref, out):
+        assert r.shape == o.shape and o.dtype == dtype
+        assert float((r - o).abs().max()) < tol * max(1.0, float(r.abs().max()))
+    assert (ref[3] == 0).any()
 
 
 @pytest.mark.parametrize("anchor", ["current", "initial"])

@@ -62,6 +62,23 @@ def test_strip_uses_one_depth_range():
         preview_strip(np.zeros((3, 3, 3), np.uint8), None, depth, np.zeros((h, w, 3)), np.zeros((h, w)))
 
 
+def test_strip_is_scaled_to_max_width_and_reuses_panels():
+    h, w = 40, 100
+    depth = np.full((h, w), 2.0, np.float32)
+    img = np.full((h, w, 3), 50, np.uint8)
+    normal = np.tile(np.float32([0, 0, -1]), (h, w, 1))
+    full = preview_strip(img, None, depth, normal, np.ones((h, w), np.float32))
+    small = preview_strip(img, None, depth, normal, np.ones((h, w), np.float32), max_width=250)
+    assert full.shape == (h, 500, 3) and small.shape == (20, 250, 3)
+    np.testing.assert_array_equal(small[:, :50], 50)  # area averaging of a flat panel keeps it
+    same = preview_strip(img, None, depth, normal, np.ones((h, w), np.float32), max_width=500)
+    np.testing.assert_array_equal(same, full)
+    red = np.zeros((h, w, 3), np.uint8)
+    red[..., 0] = 255
+    s = preview_strip(img, None, depth, normal, np.ones((h, w), np.float32), coloured=(red, red, red))
+    np.testing.assert_array_equal(s[:, 2 * w:, 0], 255)
+
+
 def test_save_png_rgb_order(tmp_path):
     rgb = np.zeros((2, 2, 3), np.uint8)
     rgb[..., 0] = 255

@@ -75,27 +75,39 @@ def colorize_confidence(conf: np.ndarray) -> np.ndarray:
     return np.repeat(g[..., None], 3, axis=-1)
 
 
+#: the strip is an overview next to the full-size single-map previews: wider strips are scaled
+#: down (encoding a 5-panel 640x480 strip at full size took longer than the three single previews)
+STRIP_MAX_WIDTH = 2000
+
+
 def preview_strip(image: np.ndarray | None, input_depth: np.ndarray | None, depth: np.ndarray,
-                  normal: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+                  normal: np.ndarray, confidence: np.ndarray, *, max_width: int | None = None,
+                  coloured: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """``image | input depth | depth | normal | confidence`` -> ``(H, 5W, 3)`` uint8.
 
     Both depths use the same range (robust range of ``depth``, else of ``input_depth``). A
     missing image or input depth is a black panel. All inputs must share ``(H, W)``.
+    ``max_width`` scales the strip down (area averaging) to at most that width;
+    ``coloured`` passes the already colourised depth, normal and confidence panels.
     """
     h, w = np.shape(depth)[:2]
     black = np.zeros((h, w, 3), np.uint8)
     rng = depth_range(depth) or depth_range(input_depth) or (0.0, 1.0)
+    if coloured is None:
+        coloured = (colorize_depth(depth, *rng), colorize_normal(normal), colorize_confidence(confidence))
     panels = [
         black if image is None else np.asarray(image, np.uint8),
         black if input_depth is None else _visible(colorize_depth(input_depth, *rng), input_depth),
-        colorize_depth(depth, *rng),
-        colorize_normal(normal),
-        colorize_confidence(confidence),
+        *coloured,
     ]
     for p in panels:
         if p.shape[:2] != (h, w):
             raise ValueError(f"preview panels must all be {w}x{h}, got {p.shape[1]}x{p.shape[0]}")
-    return np.concatenate(panels, axis=1)
+    strip = np.concatenate(panels, axis=1)
+    if max_width is not None and strip.shape[1] > max_width:
+        s = max_width / strip.shape[1]
+        strip = cv2.resize(strip, (max_width, max(1, round(h * s))), interpolation=cv2.INTER_AREA)
+    return strip
 
 
 def _visible(panel: np.ndarray, depth: np.ndarray) -> np.ndarray:
@@ -122,7 +134,8 @@ def save_png(path: str | Path, rgb: np.ndarray) -> Path:
     if a.dtype != np.uint8:
         raise ValueError(f"save_png wants uint8, got {a.dtype}")
     bgr = a[..., ::-1] if a.ndim == 3 else a
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr))
+    # level 1: previews are looked at, not archived; 3x faster than the default 3 for ~10 % more bytes
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, 1])
     if not ok:
         raise IdnError("PNG encoding failed", path)
     return write_bytes_atomic(path, buf.tobytes())

@@ -45,7 +45,7 @@ from idnrefine.io.atomic import write_bytes_atomic, write_text_atomic
 from idnrefine.io.colmap import _model_views, read_normal_map
 from idnrefine.io.maps import check_shape, clean, save_map
 from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, depth_range,
-                                  preview_strip, save_png)
+                                  preview_strip, save_png, STRIP_MAX_WIDTH)
 from idnrefine.io.view import Scene
 
 MAP_FORMATS = ("png", "exr", "npy", "pfm")
@@ -322,13 +322,14 @@ class OutputWorkspace:
                 save_map(p, arr, kind=kind, depth_scale=self.depth_scale)
                 paths[f"{kind}_{fmt}"] = p
         rng = depth_range(d) or depth_range(input_depth) or (0.0, 1.0)
-        for what, rgb in (("depth", colorize_depth(d, *rng)), ("normal", colorize_normal(n)),
-                          ("confidence", colorize_confidence(c))):
+        coloured = (colorize_depth(d, *rng), colorize_normal(n), colorize_confidence(c))
+        for what, rgb in zip(("depth", "normal", "confidence"), coloured):
             paths[f"preview_{what}"] = save_png(self.preview_path(name, what), rgb)
         colmap_dense.write_array(paths["depth"], d)
         colmap_dense.write_array(paths["normal"], n)
         colmap_dense.write_array(paths["confidence"], c)
-        save_png(paths["preview"], preview_strip(image, input_depth, d, n, c))
+        save_png(paths["preview"], preview_strip(image, input_depth, d, n, c, max_width=STRIP_MAX_WIDTH,
+                                                   coloured=coloured))
         return paths
 
     def _write_format_note(self) -> None:

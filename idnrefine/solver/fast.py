@@ -89,26 +89,75 @@ def _jit(fn):
 
 # ----------------------------------------------------------------------------- kernels (numba)
 
+def _exp(y):
+    """``exp(y)`` for ``y <= 0`` in plain arithmetic, so that loops calling it vectorise (libm's
+    ``exp`` is a scalar call). ``2^t``, ``t = y log2(e) = -m + f`` with integer ``m`` and
+    ``|f| <= 1/2``: a degree-13 Taylor polynomial for ``2^f`` (error < 1e-16) times ``2^-m``
+    from the bits of ``m``. Relative error ~1e-15 (tested against ``math.exp``); 0 below -700.
+    """
+    t = max(y, -700.0) * 1.4426950408889634
+    r = math.floor(0.5 - t)  # m = round(-t) >= 0
+    g = (t + r) * 0.6931471805599453
+    p = 1.0 / 6227020800.0
+    p = p * g + 1.0 / 479001600.0
+    p = p * g + 1.0 / 39916800.0
+    p = p * g + 1.0 / 3628800.0
+    p = p * g + 1.0 / 362880.0
+    p = p * g + 1.0 / 40320.0
+    p = p * g + 1.0 / 5040.0
+    p = p * g + 1.0 / 720.0
+    p = p * g + 1.0 / 120.0
+    p = p * g + 1.0 / 24.0
+    p = p * g + 1.0 / 6.0
+    p = p * g + 0.5
+    p = p * g + 1.0
+    p = p * g + 1.0
+    m = np.int64(r)
+    p = p * (0.5 if (m & 1) else 1.0)
+    p = p * (0.25 if (m & 2) else 1.0)
+    p = p * (0.0625 if (m & 4) else 1.0)
+    p = p * (0.00390625 if (m & 8) else 1.0)
+    p = p * (1.52587890625e-05 if (m & 16) else 1.0)
+    p = p * (2.3283064365386963e-10 if (m & 32) else 1.0)
+    p = p * (5.421010862427522e-20 if (m & 64) else 1.0)
+    p = p * (2.938735877055719e-39 if (m & 128) else 1.0)
+    p = p * (8.636168555094445e-78 if (m & 256) else 1.0)
+    p = p * (7.458340731200207e-155 if (m & 512) else 1.0)
+    return p if y > -700.0 else 0.0
+
+
 def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
-    """``out[2m]`` = weight to the neighbour ``(o_m, 0)`` below, ``out[2m+1]`` to ``(0, o_m)`` right."""
+    """``out[2m]`` = weight to the neighbour ``(o_m, 0)`` below, ``out[2m+1]`` to ``(0, o_m)`` right.
+
+    Per row and offset, channels outer and pixels inner on 0-based row slices, so that it
+    vectorises (with :func:`_exp`).
+    """
     c, h, w = image.shape
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
+        d2 = np.empty(w)
         for m in range(offs.shape[0]):
             o = offs[m]
-            for x in range(w):
-                for which in range(2):
-                    yy = y + o if which == 0 else y
-                    xx = x if which == 0 else x + o
-                    if yy >= h or xx >= w:
-                        out[2 * m + which, y, x] = 0.0
-                        continue
-                    d2 = 0.0
+            spatial = -o / sigma_spatial
+            for which in range(2):
+                ch_out = 2 * m + which
+                yy = y + o if which == 0 else y
+                n = (w if yy < h else 0) if which == 0 else max(w - o, 0)
+                xo = 0 if which == 0 else o
+                for x in range(w):
+                    d2[x] = 0.0
+                if n > 0:
                     for ch in range(c):
-                        t = np.float64(image[ch, y, x]) - np.float64(image[ch, yy, xx])
-                        d2 += t * t
-                    colour = min(d2 / sigma_color, cap)
-                    out[2 * m + which, y, x] = math.exp(-o / sigma_spatial - colour)
+                        A = image[ch, y, 0:n]
+                        B = image[ch, yy, xo:xo + n]
+                        for i in range(n):
+                            t = np.float64(A[i]) - np.float64(B[i])
+                            d2[i] += t * t
+                O = out[ch_out, y]
+                for i in range(n):
+                    O[i] = _exp(spatial - min(d2[i] / sigma_color, cap))
+                for i in range(n, w):
+                    O[i] = 0.0
 
 
 def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alpha, decay, plane_eps,
@@ -428,11 +477,150 @@ def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, foc
         N2[:] = o2
         CNR[:] = oc
 
+def _upsample_kernel(dc, nc, cdc, cnc, imgc, imgf, kinv_c, kinv_f, sigma_color, cap, plane_eps, ratio_max,
+                     out_d, out_n, out_cd, out_cn):
+    """``pyramid.upsample_prior`` per fine pixel: its four nearest coarse pixels' planes, weighted by
+    bilinear position, colour and confidence (float64 sums)."""
+    hc, wc = dc.shape
+    nch, hf, wf = imgf.shape
+    ratio_min = 1.0 / ratio_max
+    for y_ in prange(hf):
+        y = np.int64(y_)
+        vc = (y - 0.5) / 2  # fine v = 2 v_c + 0.5
+        v0 = np.int64(math.floor(vc))
+        for x in range(wf):
+            uc = (x - 0.5) / 2
+            u0 = np.int64(math.floor(uc))
+            fx = kinv_f[0, 0] * x + kinv_f[0, 1] * y + kinv_f[0, 2]
+            fy = kinv_f[1, 0] * x + kinv_f[1, 1] * y + kinv_f[1, 2]
+            fz = kinv_f[2, 0] * x + kinv_f[2, 1] * y + kinv_f[2, 2]
+            lim = -plane_eps * math.sqrt(fx * fx + fy * fy + fz * fz)
+            num_d = 0.0
+            den_d = 0.0
+            n0 = 0.0
+            n1 = 0.0
+            n2 = 0.0
+            den_n = 0.0
+            wsum = 0.0
+            for oy in range(2):
+                iy = v0 + oy
+                wy = 1.0 - abs(vc - iy)
+                if iy < 0 or iy >= hc or wy <= 0.0:
+                    continue
+                for ox in range(2):
+                    ix = u0 + ox
+                    wx = 1.0 - abs(uc - ix)
+                    if ix < 0 or ix >= wc or wx <= 0.0:
+                        continue
+                    d_g = np.float64(dc[iy, ix])
+                    if not d_g > 0.0:
+                        continue
+                    colour = 0.0
+                    for c in range(nch):
+                        t = np.float64(imgf[c, y, x]) - np.float64(imgc[c, iy, ix])
+                        colour += t * t
+                    wpos = wy * wx * _exp(-min(colour / sigma_color, cap))
+                    gx = np.float64(nc[0, iy, ix])
+                    gy = np.float64(nc[1, iy, ix])
+                    gz = np.float64(nc[2, iy, ix])
+                    cx = kinv_c[0, 0] * ix + kinv_c[0, 1] * iy + kinv_c[0, 2]
+                    cy = kinv_c[1, 0] * ix + kinv_c[1, 1] * iy + kinv_c[1, 2]
+                    cz = kinv_c[2, 0] * ix + kinv_c[2, 1] * iy + kinv_c[2, 2]
+                    pnum = gx * cx + gy * cy + gz * cz
+                    pden = gx * fx + gy * fy + gz * fz
+                    d_p = d_g
+                    if pden < lim:
+                        ratio = pnum / pden
+                        if ratio > ratio_min and ratio < ratio_max:
+                            d_p = d_g * ratio
+                    c_d = np.float64(cdc[iy, ix])
+                    c_n = np.float64(cnc[iy, ix])
+                    num_d += wpos * c_d * d_p
+                    den_d += wpos * c_d
+                    n0 += wpos * c_n * gx
+                    n1 += wpos * c_n * gy
+                    n2 += wpos * c_n * gz
+                    den_n += wpos * c_n
+                    wsum += wpos
+            out_d[y, x] = num_d / den_d if den_d > 0.0 else 0.0
+            if den_n > 0.0:
+                n0 /= den_n
+                n1 /= den_n
+                n2 /= den_n
+            else:
+                n0 = n1 = n2 = 0.0
+            nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            good = nn > 1e-6
+            out_n[0, y, x] = n0 / nn if good else 0.0
+            out_n[1, y, x] = n1 / nn if good else 0.0
+            out_n[2, y, x] = n2 / nn if good else -1.0
+            out_cd[y, x] = den_d / wsum if wsum > 0.0 else 0.0
+            out_cn[y, x] = den_n / wsum if (good and wsum > 0.0) else 0.0
+
+
+def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
+    """``pyramid.downsample`` of one view: 2x2 blocks (odd sizes: the missing pixels weigh 0)."""
+    h, w = d.shape
+    nch = img.shape[0]
+    h2, w2 = od.shape
+    for y2_ in prange(h2):
+        y2 = np.int64(y2_)
+        for x2 in range(w2):
+            sd = 0.0
+            scd = 0.0
+            swd = 0.0
+            n0 = 0.0
+            n1 = 0.0
+            n2 = 0.0
+            scn = 0.0
+            swn = 0.0
+            cnt = 0.0
+            for c in range(nch):
+                oimg[c, y2, x2] = 0.0
+            for yy in range(2 * y2, min(2 * y2 + 2, h)):
+                for xx in range(2 * x2, min(2 * x2 + 2, w)):
+                    c_d = np.float64(cd[yy, xx])
+                    wd = c_d ** sharpness
+                    sd += wd * np.float64(d[yy, xx])
+                    scd += wd * c_d
+                    swd += wd
+                    c_n = np.float64(cn[yy, xx])
+                    wn = c_n ** sharpness
+                    n0 += wn * np.float64(n[0, yy, xx])
+                    n1 += wn * np.float64(n[1, yy, xx])
+                    n2 += wn * np.float64(n[2, yy, xx])
+                    scn += wn * c_n
+                    swn += wn
+                    cnt += 1.0
+                    for c in range(nch):
+                        oimg[c, y2, x2] += img[c, yy, xx]
+            for c in range(nch):
+                oimg[c, y2, x2] /= cnt
+            od[y2, x2] = sd / swd if swd > 0.0 else 0.0
+            ocd[y2, x2] = scd / swd if swd > 0.0 else 0.0
+            if swn > 0.0:
+                n0 /= swn
+                n1 /= swn
+                n2 /= swn
+                c_out = scn / swn
+            else:
+                n0 = n1 = n2 = c_out = 0.0
+            nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
+            good = nn > 1e-6
+            on[0, y2, x2] = n0 / nn if good else 0.0
+            on[1, y2, x2] = n1 / nn if good else 0.0
+            on[2, y2, x2] = n2 / nn if good else -1.0
+            ocn[y2, x2] = c_out if good else 0.0
+
+
 if HAVE_NUMBA:
     _slopes = njit(cache=True, inline="always", error_model="numpy")(_slopes)
+    _exp = njit(cache=True, inline="always", error_model="numpy")(_exp)
     _affinity_nb = _jit(_affinity_kernel)
     _d_nb = _jit(_d_kernel)
     _n_nb = _jit(_n_kernel)
+    _upsample_nb = _jit(_upsample_kernel)
+    _downsample_nb = _jit(_downsample_kernel)
 
 
 # ------------------------------------------------------------------------------- host side
@@ -606,6 +794,60 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
         return t.to(dev)
 
     return stack(outs_d, True), stack(outs_n, False), stack(outs_cd, True), stack(outs_cn, True)
+
+
+def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, conf_n_c: Tensor, image_c: Tensor,
+                         K_c: Tensor, image_f: Tensor, K_f: Tensor, sigma_color: float, max_color_exponent: float
+                         ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`idnrefine.solver.pyramid.upsample_prior` in one pass (CPU, no gradient); same arguments."""
+    _require_numba()
+    np_dtype = np.float64 if depth_c.dtype == torch.float64 else np.float32
+    kc, kf = torch.linalg.inv(K_c.double()), torch.linalg.inv(K_f.double())
+    hf, wf = image_f.shape[-2:]
+    outs = []
+    for i in range(depth_c.shape[0]):
+        def arr(t: Tensor) -> np.ndarray:
+            return np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False))
+
+        d = np.empty((hf, wf), np_dtype)
+        n = np.empty((3, hf, wf), np_dtype)
+        cd = np.empty((hf, wf), np_dtype)
+        cn = np.empty((hf, wf), np_dtype)
+        with _LAUNCH:
+            _upsample_nb(arr(depth_c[:, 0]), arr(normal_c), arr(conf_d_c[:, 0]), arr(conf_n_c[:, 0]), arr(image_c),
+                         arr(image_f), kc[i].numpy(), kf[i].numpy(), float(sigma_color), float(max_color_exponent),
+                         PLANE_EPS, MAX_DEPTH_RATIO, d, n, cd, cn)
+        outs.append([torch.from_numpy(x) for x in (d, n, cd, cn)])
+    dev = depth_c.device
+    d, n, cd, cn = (torch.stack([o[j] for o in outs]).to(dev) for j in range(4))
+    return d[:, None], n, cd[:, None], cn[:, None]
+
+
+def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
+                     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """:func:`idnrefine.solver.pyramid.downsample` in one pass (CPU, no gradient); same arguments."""
+    from idnrefine.geometry import scale_intrinsics
+    from idnrefine.solver.pyramid import SHARPNESS, next_size
+
+    _require_numba()
+    np_dtype = np.float64 if depth.dtype == torch.float64 else np.float32
+    b, _, h, w = depth.shape
+    h2, w2 = next_size(h, w)
+    outs = []
+    for i in range(b):
+        def arr(t: Tensor) -> np.ndarray:
+            return np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False))
+
+        img = arr(image)
+        o = (np.empty((h2, w2), np_dtype), np.empty((3, h2, w2), np_dtype), np.empty((h2, w2), np_dtype),
+             np.empty((h2, w2), np_dtype), np.empty((img.shape[0], h2, w2), np_dtype))
+        with _LAUNCH:
+            _downsample_nb(arr(depth[:, 0]), arr(normal), arr(conf_d[:, 0]), arr(conf_n[:, 0]), img, float(SHARPNESS),
+                           *o)
+        outs.append([torch.from_numpy(x) for x in o])
+    dev = depth.device
+    d, n, cd, cn, im = (torch.stack([o[j] for o in outs]).to(dev) for j in range(5))
+    return d[:, None], n, cd[:, None], cn[:, None], im, scale_intrinsics(K, 0.5)
 
 
 def numba_available() -> bool:

@@ -117,7 +117,8 @@ def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
 
 
 def take_prior(d: Tensor, n: Tensor, cd: Tensor, cn: Tensor, img: Tensor, k: Tensor, prior: tuple,
-               sigma_color: float, prior_weight: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+               sigma_color: float, prior_weight: float, backend: str = "torch"
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Hand a coarser level's solution ``prior = (d, n, c_d, c_n, image, K)`` to this level.
 
     A pixel takes the prior's depth (confidence × ``prior_weight``) where its own depth confidence
@@ -125,7 +126,13 @@ def take_prior(d: Tensor, n: Tensor, cd: Tensor, cn: Tensor, img: Tensor, k: Ten
     point keeps its measured depth but takes the coarse plane's normal, which it could not fit.
     """
     pd, pn, pcd, pcn, pimg, pk = prior
-    ud, un, ucd, ucn = upsample_prior(pd, pn, pcd, pcn, pimg, pk, img, k, sigma_color, MAX_COLOR_EXPONENT)
+    if backend == "numba":
+        from idnrefine.solver import fast
+
+        up = fast.upsample_prior_numba
+    else:
+        up = upsample_prior
+    ud, un, ucd, ucn = up(pd, pn, pcd, pcn, pimg, pk, img, k, sigma_color, MAX_COLOR_EXPONENT)
     ucd, ucn = prior_weight * ucd, prior_weight * ucn
     take = (ud > 0) & ((ucd > cd) | (d <= 0))
     d = torch.where(take, ud, d)
@@ -224,14 +231,20 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
             more = want_coarser(strong, reach * max(int(o) for o in offsets))
         if not more:
             break
-        d, n, cd, cn, img, k = downsample(d, n, cd, cn, img, k)
+        if backend == "numba":
+            from idnrefine.solver import fast
+
+            down = fast.downsample_numba
+        else:
+            down = downsample
+        d, n, cd, cn, img, k = down(d, n, cd, cn, img, k)
     n_levels = len(pyramid)
 
     prior = None
     for lvl in reversed(range(n_levels)):
         d, n, cd, cn, img, k, aff = pyramid[lvl]
         if prior is not None:
-            d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight)
+            d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight, backend)
         d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, affinity=aff, **kw)
         prior = (d, n, cd, cn, img, k)
 

@@ -176,7 +176,12 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
             del strong
         if not more:
             break
-        d, n, cd, cn, img, k = _downsample_strips(d, n, cd, cn, img, k)
+        if backend == "numba":  # one pass, no temporaries: no strips needed
+            from idnrefine.solver import fast
+
+            d, n, cd, cn, img, k = fast.downsample_numba(d, n, cd, cn, img, k)
+        else:
+            d, n, cd, cn, img, k = _downsample_strips(d, n, cd, cn, img, k)
 
     hal = halo(iterations, offsets, False) + 2
     prior = None
@@ -187,7 +192,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
         core = tile_size(tile_px, hal, hh, ww) if tile is None else (tile if max(hh, ww) > tile else None)
         if core is None:
             if prior is not None:
-                d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight)
+                d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight, backend)
             # the affinity is recomputed inside the level: the same values solve_torch passes
             d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, **kw)
         else:
@@ -201,7 +206,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
                     pd, pn, pcd, pcn, pimg, pk = prior
                     c0, c1, e0, e1 = a0 // 2, (a1 + 1) // 2, b0 // 2, (b1 + 1) // 2
                     cp = tuple(_crop(t, c0, c1, e0, e1) for t in (pd, pn, pcd, pcn, pimg)) + (_shift_K(pk, e0, c0),)
-                    td, tn, tcd, tcn = take_prior(td, tn, tcd, tcn, timg, kc, cp, sigma_color, prior_weight)
+                    td, tn, tcd, tcn = take_prior(td, tn, tcd, tcn, timg, kc, cp, sigma_color, prior_weight, backend)
                 rd, rn, rcd, rcn = _solve_level(td, tn, tcd, tcn, timg, kc, iterations=iterations, **kw)
                 sl = (..., slice(y0 - a0, y1 - a0), slice(x0 - b0, x1 - b0))
                 out_d[..., y0:y1, x0:x1] = rd[sl]
