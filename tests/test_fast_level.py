@@ -106,23 +106,6 @@ def test_level_reuses_a_given_full_affinity_and_leaves_inputs_alone():
         assert torch.equal(x, c)
 
 
-def test_vectorisable_exp_is_exp():
-    from numba import njit
-
-    @njit
-    def many(y):
-        out = np.empty_like(y)
-        for i in range(y.size):
-            out[i] = fast._exp(y[i])
-        return out
-
-    y = -np.concatenate([np.linspace(0, 40, 20001), np.random.default_rng(0).uniform(0, 700, 20000)])
-    e, ref = many(y), np.exp(y)
-    assert float((np.abs(e - ref) / ref).max()) < 1e-13
-    assert float((np.abs(e - ref) / ref)[y > -40].max()) < 1e-14
-    assert many(np.array([-701.0, -1e6, -np.inf])).tolist() == [0.0, 0.0, 0.0]
-
-
 def test_compact_affinity_is_the_symmetric_half():
     image = 255 * torch.rand(1, 3, 23, 31, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
     offsets = (1, 3, 5, 10)

@@ -89,48 +89,11 @@ def _jit(fn):
 
 # ----------------------------------------------------------------------------- kernels (numba)
 
-def _exp(y):
-    """``exp(y)`` for ``y <= 0`` in plain arithmetic, so that loops calling it vectorise (libm's
-    ``exp`` is a scalar call). ``2^t``, ``t = y log2(e) = -m + f`` with integer ``m`` and
-    ``|f| <= 1/2``: a degree-13 Taylor polynomial for ``2^f`` (error < 1e-16) times ``2^-m``
-    from the bits of ``m``. Relative error ~1e-15 (tested against ``math.exp``); 0 below -700.
-    """
-    t = max(y, -700.0) * 1.4426950408889634
-    r = math.floor(0.5 - t)  # m = round(-t) >= 0
-    g = (t + r) * 0.6931471805599453
-    p = 1.0 / 6227020800.0
-    p = p * g + 1.0 / 479001600.0
-    p = p * g + 1.0 / 39916800.0
-    p = p * g + 1.0 / 3628800.0
-    p = p * g + 1.0 / 362880.0
-    p = p * g + 1.0 / 40320.0
-    p = p * g + 1.0 / 5040.0
-    p = p * g + 1.0 / 720.0
-    p = p * g + 1.0 / 120.0
-    p = p * g + 1.0 / 24.0
-    p = p * g + 1.0 / 6.0
-    p = p * g + 0.5
-    p = p * g + 1.0
-    p = p * g + 1.0
-    m = np.int64(r)
-    p = p * (0.5 if (m & 1) else 1.0)
-    p = p * (0.25 if (m & 2) else 1.0)
-    p = p * (0.0625 if (m & 4) else 1.0)
-    p = p * (0.00390625 if (m & 8) else 1.0)
-    p = p * (1.52587890625e-05 if (m & 16) else 1.0)
-    p = p * (2.3283064365386963e-10 if (m & 32) else 1.0)
-    p = p * (5.421010862427522e-20 if (m & 64) else 1.0)
-    p = p * (2.938735877055719e-39 if (m & 128) else 1.0)
-    p = p * (8.636168555094445e-78 if (m & 256) else 1.0)
-    p = p * (7.458340731200207e-155 if (m & 512) else 1.0)
-    return p if y > -700.0 else 0.0
-
-
 def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
     """``out[2m]`` = weight to the neighbour ``(o_m, 0)`` below, ``out[2m+1]`` to ``(0, o_m)`` right.
 
-    Per row and offset, channels outer and pixels inner on 0-based row slices, so that it
-    vectorises (with :func:`_exp`).
+    Per row and offset, channels outer and pixels inner on 0-based row slices (1.8x faster than
+    pixel-outer with bounds tests, measured).
     """
     c, h, w = image.shape
     for y_ in prange(h):
@@ -155,7 +118,7 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                             d2[i] += t * t
                 O = out[ch_out, y]
                 for i in range(n):
-                    O[i] = _exp(spatial - min(d2[i] / sigma_color, cap))
+                    O[i] = math.exp(spatial - min(d2[i] / sigma_color, cap))
                 for i in range(n, w):
                     O[i] = 0.0
 
@@ -478,9 +441,14 @@ def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, foc
         CNR[:] = oc
 
 def _upsample_kernel(dc, nc, cdc, cnc, imgc, imgf, kinv_c, kinv_f, sigma_color, cap, plane_eps, ratio_max,
-                     out_d, out_n, out_cd, out_cn):
+                     ixs, wxs, out_d, out_n, out_cd, out_cn):
     """``pyramid.upsample_prior`` per fine pixel: its four nearest coarse pixels' planes, weighted by
-    bilinear position, colour and confidence (float64 sums)."""
+    bilinear position, colour and confidence.
+
+    The coarse row of a tap depends on the fine row only, its column on the fine column only:
+    ``ixs[ox]`` (unsigned, clamped) and ``wxs[ox]`` (bilinear weight, 0 outside) are tabulated
+    once, so that the loops over fine columns are branch-free gathers that vectorise.
+    """
     hc, wc = dc.shape
     nch, hf, wf = imgf.shape
     ratio_min = 1.0 / ratio_max
@@ -488,74 +456,87 @@ def _upsample_kernel(dc, nc, cdc, cnc, imgc, imgf, kinv_c, kinv_f, sigma_color, 
         y = np.int64(y_)
         vc = (y - 0.5) / 2  # fine v = 2 v_c + 0.5
         v0 = np.int64(math.floor(vc))
+        num_d = np.zeros(wf)
+        den_d = np.zeros(wf)
+        s0 = np.zeros(wf)
+        s1 = np.zeros(wf)
+        s2 = np.zeros(wf)
+        den_n = np.zeros(wf)
+        wsum = np.zeros(wf)
+        colour = np.empty(wf)
+        fy0 = kinv_f[0, 1] * y + kinv_f[0, 2]
+        fy1 = kinv_f[1, 1] * y + kinv_f[1, 2]
+        fy2 = kinv_f[2, 1] * y + kinv_f[2, 2]
+        for oy in range(2):
+            iy = v0 + oy
+            wy = 1.0 - abs(vc - iy)
+            if iy < 0 or iy >= hc or wy <= 0.0:
+                continue
+            cy0 = kinv_c[0, 1] * iy + kinv_c[0, 2]
+            cy1 = kinv_c[1, 1] * iy + kinv_c[1, 2]
+            cy2 = kinv_c[2, 1] * iy + kinv_c[2, 2]
+            DC = dc[iy]
+            CD = cdc[iy]
+            CN = cnc[iy]
+            N0 = nc[0, iy]
+            N1 = nc[1, iy]
+            N2 = nc[2, iy]
+            for ox in range(2):
+                IX = ixs[ox]
+                WX = wxs[ox]
+                for x in range(wf):
+                    colour[x] = 0.0
+                for c in range(nch):
+                    IF = imgf[c, y]
+                    IC = imgc[c, iy]
+                    for x in range(wf):
+                        t = np.float64(IF[x]) - np.float64(IC[IX[x]])
+                        colour[x] += t * t
+                for x in range(wf):
+                    j = IX[x]
+                    d_g = np.float64(DC[j])
+                    wpos = wy * WX[x] * math.exp(-min(colour[x] / sigma_color, cap))
+                    wpos = wpos if d_g > 0.0 else 0.0
+                    gx = np.float64(N0[j])
+                    gy = np.float64(N1[j])
+                    gz = np.float64(N2[j])
+                    fj = np.float64(j)
+                    pnum = gx * (kinv_c[0, 0] * fj + cy0) + gy * (kinv_c[1, 0] * fj + cy1) + gz * (kinv_c[2, 0] * fj + cy2)
+                    fx = kinv_f[0, 0] * x + fy0
+                    fyy = kinv_f[1, 0] * x + fy1
+                    fz = kinv_f[2, 0] * x + fy2
+                    pden = gx * fx + gy * fyy + gz * fz
+                    front = pden < -plane_eps * math.sqrt(fx * fx + fyy * fyy + fz * fz)
+                    ratio = pnum / (pden if front else -1.0)
+                    ok = front & (ratio > ratio_min) & (ratio < ratio_max)
+                    d_p = d_g * ratio if ok else d_g
+                    c_d = np.float64(CD[j])
+                    c_n = np.float64(CN[j])
+                    num_d[x] += wpos * c_d * d_p
+                    den_d[x] += wpos * c_d
+                    s0[x] += wpos * c_n * gx
+                    s1[x] += wpos * c_n * gy
+                    s2[x] += wpos * c_n * gz
+                    den_n[x] += wpos * c_n
+                    wsum[x] += wpos
         for x in range(wf):
-            uc = (x - 0.5) / 2
-            u0 = np.int64(math.floor(uc))
-            fx = kinv_f[0, 0] * x + kinv_f[0, 1] * y + kinv_f[0, 2]
-            fy = kinv_f[1, 0] * x + kinv_f[1, 1] * y + kinv_f[1, 2]
-            fz = kinv_f[2, 0] * x + kinv_f[2, 1] * y + kinv_f[2, 2]
-            lim = -plane_eps * math.sqrt(fx * fx + fy * fy + fz * fz)
-            num_d = 0.0
-            den_d = 0.0
-            n0 = 0.0
-            n1 = 0.0
-            n2 = 0.0
-            den_n = 0.0
-            wsum = 0.0
-            for oy in range(2):
-                iy = v0 + oy
-                wy = 1.0 - abs(vc - iy)
-                if iy < 0 or iy >= hc or wy <= 0.0:
-                    continue
-                for ox in range(2):
-                    ix = u0 + ox
-                    wx = 1.0 - abs(uc - ix)
-                    if ix < 0 or ix >= wc or wx <= 0.0:
-                        continue
-                    d_g = np.float64(dc[iy, ix])
-                    if not d_g > 0.0:
-                        continue
-                    colour = 0.0
-                    for c in range(nch):
-                        t = np.float64(imgf[c, y, x]) - np.float64(imgc[c, iy, ix])
-                        colour += t * t
-                    wpos = wy * wx * _exp(-min(colour / sigma_color, cap))
-                    gx = np.float64(nc[0, iy, ix])
-                    gy = np.float64(nc[1, iy, ix])
-                    gz = np.float64(nc[2, iy, ix])
-                    cx = kinv_c[0, 0] * ix + kinv_c[0, 1] * iy + kinv_c[0, 2]
-                    cy = kinv_c[1, 0] * ix + kinv_c[1, 1] * iy + kinv_c[1, 2]
-                    cz = kinv_c[2, 0] * ix + kinv_c[2, 1] * iy + kinv_c[2, 2]
-                    pnum = gx * cx + gy * cy + gz * cz
-                    pden = gx * fx + gy * fy + gz * fz
-                    d_p = d_g
-                    if pden < lim:
-                        ratio = pnum / pden
-                        if ratio > ratio_min and ratio < ratio_max:
-                            d_p = d_g * ratio
-                    c_d = np.float64(cdc[iy, ix])
-                    c_n = np.float64(cnc[iy, ix])
-                    num_d += wpos * c_d * d_p
-                    den_d += wpos * c_d
-                    n0 += wpos * c_n * gx
-                    n1 += wpos * c_n * gy
-                    n2 += wpos * c_n * gz
-                    den_n += wpos * c_n
-                    wsum += wpos
-            out_d[y, x] = num_d / den_d if den_d > 0.0 else 0.0
-            if den_n > 0.0:
-                n0 /= den_n
-                n1 /= den_n
-                n2 /= den_n
-            else:
-                n0 = n1 = n2 = 0.0
+            dd = den_d[x]
+            dn = den_n[x]
+            ws = wsum[x]
+            out_d[y, x] = num_d[x] / (dd if dd > 0.0 else 1.0) if dd > 0.0 else 0.0
+            r = 1.0 / (dn if dn > 0.0 else 1.0)
+            n0 = s0[x] * r if dn > 0.0 else 0.0
+            n1 = s1[x] * r if dn > 0.0 else 0.0
+            n2 = s2[x] * r if dn > 0.0 else 0.0
             nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
             good = nn > 1e-6
-            out_n[0, y, x] = n0 / nn if good else 0.0
-            out_n[1, y, x] = n1 / nn if good else 0.0
-            out_n[2, y, x] = n2 / nn if good else -1.0
-            out_cd[y, x] = den_d / wsum if wsum > 0.0 else 0.0
-            out_cn[y, x] = den_n / wsum if (good and wsum > 0.0) else 0.0
+            inv = 1.0 / (nn if good else 1.0)
+            out_n[0, y, x] = n0 * inv if good else 0.0
+            out_n[1, y, x] = n1 * inv if good else 0.0
+            out_n[2, y, x] = n2 * inv if good else -1.0
+            rw = 1.0 / (ws if ws > 0.0 else 1.0)
+            out_cd[y, x] = dd * rw if ws > 0.0 else 0.0
+            out_cn[y, x] = dn * rw if (good and ws > 0.0) else 0.0
 
 
 def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
@@ -563,6 +544,7 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
     h, w = d.shape
     nch = img.shape[0]
     h2, w2 = od.shape
+    four = sharpness == 4.0
     for y2_ in prange(h2):
         y2 = np.int64(y2_)
         for x2 in range(w2):
@@ -580,12 +562,12 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
             for yy in range(2 * y2, min(2 * y2 + 2, h)):
                 for xx in range(2 * x2, min(2 * x2 + 2, w)):
                     c_d = np.float64(cd[yy, xx])
-                    wd = c_d ** sharpness
+                    wd = (c_d * c_d) * (c_d * c_d) if four else c_d ** sharpness  # pow() is a slow call
                     sd += wd * np.float64(d[yy, xx])
                     scd += wd * c_d
                     swd += wd
                     c_n = np.float64(cn[yy, xx])
-                    wn = c_n ** sharpness
+                    wn = (c_n * c_n) * (c_n * c_n) if four else c_n ** sharpness
                     n0 += wn * np.float64(n[0, yy, xx])
                     n1 += wn * np.float64(n[1, yy, xx])
                     n2 += wn * np.float64(n[2, yy, xx])
@@ -615,7 +597,6 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
 
 if HAVE_NUMBA:
     _slopes = njit(cache=True, inline="always", error_model="numpy")(_slopes)
-    _exp = njit(cache=True, inline="always", error_model="numpy")(_exp)
     _affinity_nb = _jit(_affinity_kernel)
     _d_nb = _jit(_d_kernel)
     _n_nb = _jit(_n_kernel)
@@ -804,6 +785,17 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
     np_dtype = np.float64 if depth_c.dtype == torch.float64 else np.float32
     kc, kf = torch.linalg.inv(K_c.double()), torch.linalg.inv(K_f.double())
     hf, wf = image_f.shape[-2:]
+    wc = depth_c.shape[-1]
+    # per fine column x and tap ox: the coarse column (clamped, unsigned so numba's indexing has
+    # no negative-index branch) and its bilinear weight (0 outside the coarse image)
+    x = np.arange(wf)
+    uc = (x - 0.5) / 2
+    ixs = np.empty((2, wf), np.uint64)
+    wxs = np.empty((2, wf))
+    for ox in range(2):
+        ix = np.floor(uc).astype(np.int64) + ox
+        wxs[ox] = np.where((ix >= 0) & (ix < wc), 1.0 - np.abs(uc - ix), 0.0)
+        ixs[ox] = np.clip(ix, 0, wc - 1)
     outs = []
     for i in range(depth_c.shape[0]):
         def arr(t: Tensor) -> np.ndarray:
@@ -816,7 +808,7 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
         with _LAUNCH:
             _upsample_nb(arr(depth_c[:, 0]), arr(normal_c), arr(conf_d_c[:, 0]), arr(conf_n_c[:, 0]), arr(image_c),
                          arr(image_f), kc[i].numpy(), kf[i].numpy(), float(sigma_color), float(max_color_exponent),
-                         PLANE_EPS, MAX_DEPTH_RATIO, d, n, cd, cn)
+                         PLANE_EPS, MAX_DEPTH_RATIO, ixs, wxs, d, n, cd, cn)
         outs.append([torch.from_numpy(x) for x in (d, n, cd, cn)])
     dev = depth_c.device
     d, n, cd, cn = (torch.stack([o[j] for o in outs]).to(dev) for j in range(4))
