@@ -2,11 +2,13 @@
 
 For each predictor: the paper's depth metrics and completeness of (a) the predictor's initial depth
 and (b) the solver's output fed the hybrid confidence, plus seconds per view on this machine.
-Targets are evenly spaced frames of the LAST QUARTER of the sequence (never trained on); their source
-and consistency views are chosen by the selector among last-quarter frames only.
+Targets are evenly spaced frames of the LAST QUARTER of the sequence (never trained on, never used to
+choose a setting); their source and consistency views are chosen by the selector among last-quarter
+frames only. ``--split tuning`` evaluates the first three quarters instead (the frames settings are
+chosen on; ``--frames 16`` there is the tuning set of docs/mvs.md).
 
     python benchmarks/mvs.py [--data ../shared/data/hololens-000] [--frames 15] [--sources 3]
-                             [--weights PATH] [--threads 2]
+                             [--weights PATH] [--threads 2] [--split held-back|tuning]
 
 Prints a markdown table. Metrics: :func:`idnrefine.evaluation.metrics.depth_metrics` (pixel-weighted
 mean over views via ``aggregate``); initial depth is evaluated where the predictor gives depth; the
@@ -40,6 +42,11 @@ KEYS = ("abs_rel", "abs_diff", "sq_rel", "rmse", "rmse_log", "delta1", "delta2",
 def held_back(n: int) -> list[int]:
     """Indices of the last quarter of a sequence of ``n`` frames."""
     return list(range(n - n // 4, n))
+
+
+def tuning(n: int) -> list[int]:
+    """Indices of the first three quarters (where settings are tuned; disjoint from :func:`held_back`)."""
+    return list(range(0, n - n // 4))
 
 
 def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
@@ -85,11 +92,13 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-planesweep", action="store_true", help="only the network of --weights")
     ap.add_argument("--cache", default=None, help="keep initial predictions here (rerun the solver stage only)")
+    ap.add_argument("--split", choices=("held-back", "tuning"), default="held-back",
+                    help="held-back: the last quarter (the reported figure); tuning: the first three quarters")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
     full = read_posed(args.data)
-    idx = held_back(len(full.views))
+    idx = (held_back if args.split == "held-back" else tuning)(len(full.views))
     scene = dataclasses.replace(full, views=[full.views[i] for i in idx])
     # evenly spaced targets, away from the quarter's ends so every target has neighbours both sides
     pick = np.linspace(2, len(scene.views) - 3, args.frames).round().astype(int)
@@ -98,7 +107,7 @@ def main() -> None:
     predictors = [] if args.no_planesweep else [("plane sweep (built-in)", PlaneSweepPredictor())]
     if args.weights:
         predictors.append((f"network ({Path(args.weights).name})", load_predictor(args.weights)))
-    print(f"hololens-000 held-back frames {scene.views[0].name}..{scene.views[-1].name}: "
+    print(f"hololens-000 {args.split} frames {scene.views[0].name}..{scene.views[-1].name}: "
           f"{len(targets)} targets, {args.sources} sources each, {args.threads} CPU threads\n")
     print("| predictor | stage | " + " | ".join(KEYS) + " | s/view |")
     print("|" + "---|" * (len(KEYS) + 3))

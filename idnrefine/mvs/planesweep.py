@@ -6,7 +6,9 @@ project, sample: a per-pixel evaluation of the plane-induced homography) and com
 target by zero-mean normalised cross-correlation (ZNCC) over a small window, which is invariant to
 the affine exposure changes of a moving auto-exposure camera. Per-source costs are combined by the
 mean of the best ``k`` sources (an occluded source is simply not among the best), each cost slice is
-smoothed with a guided filter on the target image (edge-aware aggregation), the winner takes all
+smoothed with a guided filter on the target image (edge-aware aggregation), the first stage's volume
+is aggregated semi-globally along four scanlines (:func:`semi_global`, so texture-less surfaces take
+the depth of their textured borders), the winner takes all
 and a parabola through the three costs around the winner gives a sub-plane depth. A coarse stage on
 a downsampled image narrows a fine stage's per-pixel hypotheses (coarse-to-fine). Confidence comes
 from the shape of the cost curve (the softmax mass around the winner).
@@ -64,6 +66,16 @@ class PlaneSweepConfig:
         band: hypotheses either side of the winner whose softmax mass is the confidence.
         min_texture: target intensity std (0-255 scale) below which ZNCC is meaningless; such
             pixels get confidence 0.
+        sgm_p1, sgm_p2: semi-global aggregation (:func:`semi_global`) of the first (full-range)
+            stage's cost volume: penalty for a one-plane step between neighbours and for a larger
+            jump (the latter lowered across image edges by ``sgm_edge``); ``sgm_p2 = 0`` disables it.
+        sgm_edge: intensity step (0-255) that halves ``sgm_p2``.
+        sgm_stages: how many stages, from the first, get the semi-global aggregation.
+
+    ``min_texture``, ``sgm_*`` were chosen on 16 tuning frames of hololens-000's first three quarters
+    (Abs Rel after the solver, docs/mvs.md): no SGM 0.089, P1/P2 0.05/0.3 0.085, 0.08/0.5 0.084 and
+    with ``min_texture`` 2 -> 1 0.082 (no gate at all: 0.087); SGM on the fine stage too: no gain.
+    The penalties are on the ZNCC cost's own [0, 1] scale, not on this sequence's depths.
     """
 
     stages: Sequence[SweepStage] = field(default_factory=lambda: (SweepStage(0.5, 64), SweepStage(1.0, 12, 3.0)))
@@ -74,7 +86,11 @@ class PlaneSweepConfig:
     chunk: int = 16
     tau: float = 0.02
     band: int = 1
-    min_texture: float = 2.0
+    min_texture: float = 1.0
+    sgm_p1: float = 0.08
+    sgm_p2: float = 0.5
+    sgm_edge: float = 8.0
+    sgm_stages: int = 1
 
 
 @dataclass
@@ -189,6 +205,59 @@ def best_k_mean(costs: Tensor, valid: Tensor, k: int) -> tuple[Tensor, Tensor]:
     return agg, n_valid
 
 
+def _sgm_scan(cost: Tensor, p1: float, p2: Tensor) -> Tensor:
+    """One semi-global path, left to right along the last axis.
+
+    Args:
+        cost: ``(B, D, H, W)``; p2: ``(B, 1, H, W)`` jump penalty between column ``x - 1`` and ``x``.
+    Returns:
+        ``(B, D, H, W)`` path costs ``L(p, d) = C(p, d) + min(L(p-1, d), L(p-1, d±1) + P1,
+        min_k L(p-1, k) + P2) - min_k L(p-1, k)``: each stays within ``[C, C + P2]``.
+    """
+    out = torch.empty_like(cost)
+    prev = cost[..., 0]
+    out[..., 0] = prev
+    inf = torch.full_like(prev[:, :1], float("inf"))
+    for x in range(1, cost.shape[-1]):
+        m = prev.amin(1, keepdim=True)
+        step = torch.minimum(torch.cat([prev[:, 1:], inf], 1), torch.cat([inf, prev[:, :-1]], 1)) + p1
+        best = torch.minimum(torch.minimum(prev, step), m + p2[..., x])
+        prev = cost[..., x] + best - m
+        out[..., x] = prev
+    return out
+
+
+def semi_global(cost: Tensor, guide: Tensor, p1: float, p2: float, edge: float) -> Tensor:
+    """Semi-global aggregation (Hirschmüller's SGM) of a cost volume over four paths, averaged.
+
+    Along each image row and column (both directions) a hypothesis pays ``p1`` for moving one plane
+    between neighbours (slanted surfaces) and ``p2`` for any larger jump; ``p2`` falls with the
+    intensity step between the two pixels (``p2 / (1 + |ΔI| / edge)``, never below ``p1``), so depth
+    jumps are cheap at image edges. A texture-less surface, whose own cost curve is flat, takes the
+    depth its textured borders agree on, instead of the window's noise: this is what the local
+    window and the guided filter cannot do beyond their radius.
+
+    Args:
+        cost: ``(B, D, H, W)``, planes in order (neighbouring indices = neighbouring depths).
+        guide: ``(B, 1, H, W)`` intensities in [0, 1].
+    Returns:
+        ``(B, D, H, W)`` the mean of the four path costs (same scale as ``cost`` plus at most ``p2``).
+    """
+    def penalty(g: Tensor) -> Tensor:  # jump penalty between column x-1 and x of g
+        dg = torch.cat([torch.zeros_like(g[..., :1]), (g[..., 1:] - g[..., :-1]).abs()], -1) * 255.0
+        return (p2 / (1.0 + dg / edge)).clamp_min(p1)
+
+    total = torch.zeros_like(cost)
+    for c, g, back in ((cost, guide, lambda r: r),                                   # left to right
+                       (cost.flip(-1), guide.flip(-1), lambda r: r.flip(-1)),          # right to left
+                       (cost.transpose(-1, -2), guide.transpose(-1, -2),
+                        lambda r: r.transpose(-1, -2)),                                # top to bottom
+                       (cost.transpose(-1, -2).flip(-1), guide.transpose(-1, -2).flip(-1),
+                        lambda r: r.flip(-1).transpose(-1, -2))):                      # bottom to top
+        total += back(_sgm_scan(c.contiguous(), p1, penalty(g)))
+    return total / 4.0
+
+
 def sweep_volume(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_from_t: Tensor,
                  inv_depth: Tensor, config: PlaneSweepConfig) -> tuple[Tensor, Tensor]:
     """Aggregated, guided-filtered cost volume over per-pixel inverse-depth hypotheses.
@@ -300,6 +369,8 @@ def plane_sweep(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_fr
             hyp = (centre + half * t).clamp(1.0 / depth_max, 1.0 / depth_min)
             prev_step = 2 * half / max(stage.planes - 1, 1)
         cost, n_valid = sweep_volume(img, src, kt, ks, s_from_t, hyp, config)
+        if i < config.sgm_stages and config.sgm_p2 > 0:
+            cost = semi_global(cost, to_gray(img), config.sgm_p1, config.sgm_p2, config.sgm_edge)
         inv, idx, best = winner_take_all(cost, hyp)
         if i == 0:
             conf = cost_confidence(cost, idx, config.tau, config.band)

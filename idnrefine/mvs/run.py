@@ -39,10 +39,21 @@ Progress = Callable[[str, int, int], None]
 
 #: hybrid depth confidence below this is set to 0: the solver then fills such pixels from confident
 #: neighbours instead of anchoring to them. Plane-sweep outliers on texture-less surfaces are often
-#: consistent across neighbouring views (they drift the same way), so a soft low confidence still lets
-#: them spread; measured on five training frames of hololens-000 (Abs Rel after the solver):
-#: no cut 0.36, 0.5 -> 0.34, 0.7 -> 0.23.
-MIN_CONFIDENCE = 0.7
+#: consistent across neighbouring views (they drift the same way), so a soft low confidence lets them
+#: spread: keeping the rejected pixels at confidence 0.01 instead of 0 gives Abs Rel 0.25 after the
+#: solver, against 0.08 (16 tuning frames of hololens-000's first three quarters, docs/mvs.md). The cut
+#: itself is flat between 0.3 and 0.5 there (0.2: 0.083, 0.3: 0.081, 0.4: 0.080, 0.5: 0.082): 0.4 sits
+#: in the middle of the plateau.
+MIN_CONFIDENCE = 0.4
+
+#: geometric factor of a pixel that no consistency view can judge (its point lands outside every
+#: neighbour, behind it, or on its holes). For MVS the consistency views are the target's own source
+#: views, chosen to overlap it, so "nobody sees this point" is itself evidence against it: a depth far
+#: off the surface reprojects out of the neighbours. Measured on the tuning frames: such pixels
+#: (3-7 %) have a mean Abs Rel of 1.3-1.8 and were trusted at the neutral 1.0; with 0 the solver's
+#: Abs Rel falls 0.121 -> 0.081 (8 tuning frames, the previous predictor, cut 0.7). The confidence
+#: layer's neutral default suits COLMAP, where a missing source depth means a filtered hole, not a vote.
+UNOBSERVED = 0.0
 
 #: relative depth tolerance of the multi-view consistency for MVS depth. The confidence layer's
 #: default (2 %) suits COLMAP depth; plane-sweep depth on real video is good to a few percent
@@ -113,7 +124,7 @@ def predict_view(target: View, sources: Sequence[View], predictor: Predictor, de
 
 def refine_prediction(target: View, initial: dict[str, np.ndarray], neighbours: Sequence[View], *,
                       iterations: int = 10, tau: float = MVS_TAU, min_confidence: float = MIN_CONFIDENCE,
-                      device="cpu") -> dict[str, np.ndarray]:
+                      unobserved: float = UNOBSERVED, device="cpu") -> dict[str, np.ndarray]:
     """Hybrid confidence against the neighbours' predicted depths, then the solver.
 
     Args:
@@ -121,6 +132,9 @@ def refine_prediction(target: View, initial: dict[str, np.ndarray], neighbours: 
         initial: :func:`predict_view`'s output for it.
         neighbours: other targets carrying their predicted ``depth`` (may be empty: then the
             predictor's confidence alone is used).
+        tau: relative depth tolerance of the consistency check (:data:`MVS_TAU`).
+        min_confidence: hybrid confidence below this becomes 0 (:data:`MIN_CONFIDENCE`).
+        unobserved: geometric factor of pixels no neighbour can judge (:data:`UNOBSERVED`).
     Returns:
         solved ``depth``, ``normal``, ``confidence`` (the solver's), the hybrid ``conf_depth`` it was
         fed and the pipeline's ``stats``.
@@ -132,7 +146,7 @@ def refine_prediction(target: View, initial: dict[str, np.ndarray], neighbours: 
                             meta={**target.meta, "input": "mvs"})
     # the neighbours' normals are fitted and noisy: judge by depth only
     nb = [dataclasses.replace(n, normal=None) for n in neighbours if n.depth is not None]
-    h = view_confidence(v, nb, device=device, tau=tau, rule="kth", k=1)
+    h = view_confidence(v, nb, device=device, tau=tau, rule="kth", k=1, unobserved=unobserved)
     c_d = h.depth[0, 0].cpu().numpy()
     c_d = np.where(c_d >= min_confidence, c_d, 0.0).astype(np.float32)
     # the pipeline's solver step, fed this hybrid confidence as the input's own (no second check)

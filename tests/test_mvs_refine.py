@@ -1,0 +1,96 @@
+"""Semi-global aggregation of the plane sweep and the MVS hybrid confidence (``idnrefine.mvs``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from idnrefine.demo.scene import make_demo_scene
+from idnrefine.mvs.planesweep import PlaneSweepConfig, plane_sweep, semi_global
+from idnrefine.mvs.run import MIN_CONFIDENCE, refine_prediction, view_tensors
+
+
+def _curve(d: int, best: int, depth: float = 0.5) -> torch.Tensor:
+    """A V-shaped cost curve over ``d`` planes with its minimum at ``best``."""
+    ar = torch.arange(d, dtype=torch.float32)
+    return (0.1 + depth * (ar - best).abs() / d).view(1, d, 1, 1)
+
+
+def test_semi_global_gives_a_flat_region_the_depth_of_its_borders():
+    """A texture-less patch (flat, noisy cost) inside a textured frame (clear minimum at plane 5)
+    takes plane 5; the local cost alone picks the noise's minimum."""
+    torch.manual_seed(0)
+    d, h, w = 16, 24, 24
+    cost = _curve(d, 5).expand(1, d, h, w).clone()
+    flat = 0.5 + 0.01 * torch.rand(1, d, 14, 14)
+    cost[..., 5:19, 5:19] = flat
+    guide = torch.full((1, 1, h, w), 0.5)
+    before = cost.argmin(1)[0, 5:19, 5:19]
+    after = semi_global(cost, guide, 0.03, 0.15, 8.0).argmin(1)[0, 5:19, 5:19]
+    assert (before == 5).float().mean() < 0.2
+    assert (after == 5).float().mean() > 0.95
+
+
+def test_semi_global_keeps_depth_jumps_at_image_edges_and_unique_minima():
+    d, h = 16, 8
+    cost = torch.cat([_curve(d, 3).expand(1, d, h, 10), _curve(d, 12).expand(1, d, h, 10)], -1).clone()
+    guide = torch.cat([torch.zeros(1, 1, h, 10), torch.ones(1, 1, h, 10)], -1)
+    out = semi_global(cost, guide, 0.03, 0.15, 8.0)
+    idx = out.argmin(1)[0]
+    assert (idx[:, :10] == 3).all() and (idx[:, 10:] == 12).all()
+    # path costs stay within [C, C + P2]: the aggregate is on the cost's own scale
+    assert (out >= cost - 1e-6).all() and (out <= cost + 0.15 + 1e-6).all()
+
+
+def test_semi_global_does_not_change_a_uniform_volume_winner():
+    cost = _curve(12, 7).expand(1, 12, 6, 9).contiguous()
+    out = semi_global(cost, torch.rand(1, 1, 6, 9), 0.05, 0.3, 8.0)
+    assert (out.argmin(1) == 7).all()
+    # on the winner the path terms add nothing: the minimum cost is kept exactly
+    assert torch.allclose(out[:, 7], cost[:, 7], atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def room():
+    return make_demo_scene(3, num_views=3, width=160, height=120, num_points=10).scene
+
+
+def test_plane_sweep_with_and_without_semi_global_on_the_textured_room(room):
+    """SGM is on by default and must not cost accuracy on a well-textured scene."""
+    t, s = room.views[1], [room.views[0], room.views[2]]
+    g = t.gt_depth[t.gt_depth > 0]
+    img, src, K, Ks, T = view_tensors(t, s)
+    med = {}
+    for p2 in (0.0, PlaneSweepConfig().sgm_p2):
+        r = plane_sweep(img, src, K, Ks, T, float(g.min() / 1.5), float(g.max() * 1.5),
+                        PlaneSweepConfig(sgm_p2=p2))
+        dd = r.depth[0, 0].numpy()
+        m = (t.gt_depth > 0) & (dd > 0)
+        med[p2] = float(np.median(np.abs(dd - t.gt_depth)[m] / t.gt_depth[m]))
+    assert PlaneSweepConfig().sgm_p2 > 0
+    assert med[PlaneSweepConfig().sgm_p2] < 0.02
+    assert med[PlaneSweepConfig().sgm_p2] <= med[0.0] * 1.5 + 1e-3
+
+
+def test_mvs_confidence_rejects_points_no_neighbour_sees(room):
+    """Pixels that no consistency view can judge (their points land on the neighbour's holes or
+    outside it) get confidence 0 under the MVS rule; the confidence layer's neutral
+    ``unobserved = 1`` would trust them at their own confidence. Judged pixels keep theirs."""
+    t, nb = room.views[1], room.views[0]
+    d = t.gt_depth.astype(np.float32)
+    initial = {"depth": d, "normal": np.tile(np.float32([0, 0, -1]), d.shape + (1,)),
+               "confidence": np.ones_like(d)}
+    nd = nb.gt_depth.astype(np.float32).copy()
+    nd[:, nd.shape[1] // 2:] = 0  # the neighbour measured only its left half
+    neighbour = dataclasses.replace(nb, depth=nd)
+    strict = refine_prediction(t, initial, [neighbour], iterations=2)
+    neutral = refine_prediction(t, initial, [neighbour], iterations=2, unobserved=1.0)
+    assert (neutral["conf_depth"] >= MIN_CONFIDENCE).mean() > 0.95
+    unjudged = strict["conf_depth"] == 0
+    assert 0.2 < unjudged.mean() < 0.8, "the test needs both judged and unjudged pixels"
+    # everything strict rejects, neutral trusted; what strict keeps is the same as neutral's
+    assert (neutral["conf_depth"][unjudged] >= MIN_CONFIDENCE).mean() > 0.95
+    assert np.allclose(strict["conf_depth"][~unjudged], neutral["conf_depth"][~unjudged])
