@@ -102,6 +102,19 @@ def _device(device: str) -> str:
     raise IdnError(f"unknown device {device!r} (expected auto, cpu or cuda)")
 
 
+def _initial_blocks(pixels: int, device: str) -> int:
+    """Initial hash-map capacity in 16^3-voxel blocks (each ~80 KB with colour).
+
+    On CPU open3d rehashes as blocks are activated (checked with 0.20: capacity 100 grew to the
+    352 blocks one view needed, same mesh), so a small start suffices: the old ``pixels // 32``
+    reserved 6.9 GB for 10 photos of 640 px and spent ~60 s zeroing it. A CUDA hash map is not
+    assumed to grow: it keeps the generous estimate.
+    """
+    if device.startswith("CPU"):
+        return 4096
+    return int(min(max(20000, pixels // 32), 400000))
+
+
 def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: float = 5.0,
                max_depth: float | None = None, min_confidence: float = 0.0, device: str = "auto",
                progress: Progress | None = None):
@@ -126,7 +139,7 @@ def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: f
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=((1), (1), (3)), voxel_size=p.voxel_size, block_resolution=16,
-        block_count=int(min(max(20000, pixels // 32), 400000)), device=dev)
+        block_count=_initial_blocks(pixels, p.device), device=dev)
     n = len(scene.views)
     for i, v in enumerate(scene.views):
         if v.depth is None:
