@@ -106,6 +106,10 @@ def main() -> None:
         if len(p) > 1:
             a, b, dev = line([x for x, _ in p], [y for _, y in p])
             print(f"workers {wk}: s/view = {a:.2f} s + {b:.2f} s x megapixels (max deviation {100 * dev:.0f} %)")
+            # the same without the process start (spread over only --size-views views above)
+            q = [(w * h / 1e6, r["refine_s"]) for s, nv, w, h, k, r in rows if s == "pixels" and k == wk]
+            a, b, dev = line([x for x, _ in q], [y for _, y in q])
+            print(f"workers {wk}: refine s/view = {a:.2f} s + {b:.2f} s x megapixels (max deviation {100 * dev:.0f} %)")
 
 
 if __name__ == "__main__":

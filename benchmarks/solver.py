@@ -8,7 +8,8 @@ Usage::
 Each (size, implementation) runs in its own process so that peak memory (max RSS minus the
 process's RSS once inputs exist and the kernels are loaded, on CPU; the CUDA allocator's peak on
 GPU) belongs to that solve alone. ms/iteration is the slope between a 1- and a (1+k)-iteration
-single-level solve, so one-off set-up (affinity, copies) is excluded; "peak" is that of the
+single-level solve (k = 3, 12 for the fast kernels; best of 2, 3 runs), so one-off set-up
+(affinity, copies) is excluded; "peak" is that of the
 (1+k)-iteration solve, set-up included. Implementations:
 
 * ``fast``: ``solve(..., levels=1)`` with ``backend="auto"`` (numba on CPU, Triton on CUDA);
@@ -101,11 +102,14 @@ def child(h: int, w: int, device: str, impl: str, extra: int, full: bool) -> dic
         del out
         return time.perf_counter() - t
 
+    if impl == "fast":
+        extra *= 4  # its iterations are short next to the per-solve set-up: a longer slope, more repeats
     t1 = timed(1)
     tk = timed(1 + extra)
     peak = (torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else _rss_mb()) - base
-    t1 = min(t1, timed(1))
-    tk = min(tk, timed(1 + extra))
+    for _ in range(2 if impl == "fast" else 1):
+        t1 = min(t1, timed(1))
+        tk = min(tk, timed(1 + extra))
     out = {"size": f"{w}x{h}", "device": device, "impl": impl, "ms_per_iteration": 1000 * (tk - t1) / extra,
            "peak_mb": peak, "solve_1_s": t1}
     if full and impl == "fast":

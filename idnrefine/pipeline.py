@@ -327,6 +327,17 @@ def process_view(job: ViewJob, scene: Scene | None = None) -> dict:
     (:mod:`idnrefine.parallel`). Without ``scene`` it reads the target and its sources from
     ``job.workspace`` itself (only those views), so nothing large travels with the job.
     """
+    stats, write = compute_view(job, scene)
+    write()
+    return stats
+
+
+def compute_view(job: ViewJob, scene: Scene | None = None) -> tuple[dict, Callable[[], None]]:
+    """:func:`process_view` without the writing: its stats and a callable that writes the view.
+
+    The serial runner writes one view in a background thread while it refines the next (the
+    PNG encoders release the GIL); the callable holds the full-size maps until it has run.
+    """
     from idnrefine.io.workspace import OutputWorkspace
 
     o = job.options
@@ -355,10 +366,13 @@ def process_view(job: ViewJob, scene: Scene | None = None) -> dict:
                  processed_size=[target.width, target.height], height=full.height, width=full.width)
     depth, confidence, clamped = _clamp_depth(up.depth, up.confidence, job.depth_scale)
     stats["clamped"] = clamped
-    ow = OutputWorkspace(job.out, overwrite=bool(o.get("overwrite", False)), depth_scale=job.depth_scale)
-    ow.write_view(job.name, depth, up.normal, confidence, formats=tuple(o.get("formats", ("png",))),
-                  input_depth=full.depth, image=full.image)
-    return stats
+
+    def write() -> None:
+        ow = OutputWorkspace(job.out, overwrite=bool(o.get("overwrite", False)), depth_scale=job.depth_scale)
+        ow.write_view(job.name, depth, up.normal, confidence, formats=tuple(o.get("formats", ("png",))),
+                      input_depth=full.depth, image=full.image)
+
+    return stats, write
 
 
 def run_colmap(workspace: str | Path, out: str | Path, *, input: str = "auto", device: str = "auto",
@@ -455,9 +469,22 @@ def run_colmap(workspace: str | Path, out: str | Path, *, input: str = "auto", d
         say("view", len(skipped) + len(done_now), n)
 
     if scheduler is None and workers == 1:
-        for job in jobs:
-            say("refine", len(skipped) + len(done_now), n)
-            finished(job.name, process_view(job, scene))
+        from concurrent.futures import ThreadPoolExecutor
+
+        # one view is written in the background while the next is refined; at most one write is in
+        # flight (memory stays bounded) and a view counts as finished once its files are written
+        with ThreadPoolExecutor(max_workers=1, thread_name_prefix="idnrefine-write") as writer:
+            pending = None
+            for job in jobs:
+                say("refine", len(skipped) + len(done_now), n)
+                stats, write = compute_view(job, scene)
+                if pending is not None:
+                    pending[0].result()
+                    finished(pending[1], pending[2])
+                pending = (writer.submit(write), job.name, stats)
+            if pending is not None:
+                pending[0].result()
+                finished(pending[1], pending[2])
     elif jobs:
         from idnrefine import parallel
 

@@ -1,13 +1,19 @@
-"""Fused inference kernels of one pyramid level: the D-step and N-step without autograd.
+"""Fused inference kernels of the solver: D-step, N-step, plane-fit normals, pyramid, affinity.
 
 The torch reference (``solve._solve_level`` with ``steps.d_step`` / ``steps.n_step``) builds
 ~20 full-size temporaries per neighbour and step. Here each step is one pass over the image that
-visits a pixel's 16 neighbours once and keeps every sum in registers:
+visits a pixel's 16 neighbours once and keeps every sum in row buffers that stay in L1:
 
-* **CPU**: numba, ``prange`` over rows. Sums are accumulated in float64 whatever the map dtype
-  (the maps stay in their dtype, so memory traffic is that of the input), which is why float32
-  results agree with the float32 torch path to ~1e-6 rather than bit for bit.
-* **CUDA**: Triton (:mod:`idnrefine.solver.fast_triton`), the same maths per pixel block.
+* **CPU**: numba, ``prange`` over rows. Per row, neighbours outer and pixels inner, on 0-based
+  1-D row slices, branch-free (selects): LLVM vectorises these loops (AVX2/AVX-512). Indexing a
+  2-D array with a signed ``x + dx`` made numba emit a negative-index wrap-around test per load,
+  which kept the loops scalar (4.7x slower, measured). The neighbour loops compute in the maps'
+  dtype, as the torch reference does; per-pixel prologues and epilogues (the 2x2 solve) in
+  float64. Float32 results agree with the float32 torch path to ~1e-5 (normals: a few
+  ill-conditioned fits per image flip in either implementation, ``tests/test_fast_level.py``),
+  float64 to rounding.
+* **CUDA**: Triton (:mod:`idnrefine.solver.fast_triton`), the same maths per pixel block, for the
+  D- and N-steps; the pyramid's pooling and upsampling stay in torch on the GPU.
 
 Exactly the reference maths (``steps.py``, ``solve._evolve``): Jacobi D-step (every pixel reads
 the previous iterate; the new depth and confidence go to second buffers), propagation validity
@@ -16,13 +22,12 @@ the normalised 2x2 solve with ``orient_to_camera``, slope clipping, the ``CONF_E
 anchors, general ``K`` (rays ``K^-1 (u, v, 1)``, neighbour ray ``r_i + K^-1 (dx, dy, 0)``) and no
 wrap-around (a neighbour outside the image does not exist). The N-step reads only the new depth
 and depth confidence of the neighbours, so normals and their confidence are updated in place.
+One departure in rounding only: the plane fit forms ``P_j - P_i`` as
+``(d_j - d_i) r_j + d_i (r_j - r_i)``, without the cancellation of two nearly equal points that
+costs the float32 reference ~5e-5 relative.
 
-Measured (``benchmarks/solver.py``, 2 shared cores, float32, one run): 50 ms / iteration at
-640x480 and 0.68 s at 2048x2048, 6.1x and 13.7x faster than the stacked-neighbour PyTorch
-baseline (``benchmarks/baseline_stacked.py``) with 1/25 and 1/23 of its peak memory; ~30x above
-the memory-bandwidth floor, i.e. compute bound in scalar code: LLVM does not vectorise these loops (checked in the assembly; unrolling the 16
-neighbours with constant offsets gave only 1.5x). ``error_model="numpy"`` drops numba's
-zero-division checks: every division here is guarded already.
+Measured: see ``benchmarks/README.md`` (``python benchmarks/solver.py``).
+``error_model="numpy"`` drops numba's zero-division checks: every division here is guarded.
 
 Memory: the affinity is symmetric (``w_ij`` at ``i`` for offset ``(dy, dx)`` equals ``w_ji`` at
 ``j`` for ``(-dy, -dx)``, bit for bit), so :func:`compact_affinity` stores 8 of the 16 maps and the
