@@ -128,6 +128,26 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                     O[i] = 0.0
 
 
+def _span(k, y, h, w, dys, dxs, ach, aat):
+    """Neighbour ``k`` of row ``y``: whether its row exists, ``dx``, its row ``yj``, the range
+    ``[x0, x1)`` of pixels of row ``y`` whose neighbour is inside the image, and where its
+    affinity is stored (channel, row, column offset; compact storage keeps "up"/"left" at ``j``)."""
+    dy = dys[k]
+    dx = dxs[k]
+    yj = y + dy
+    ay = yj if aat[k] else y
+    ao = dx if aat[k] else 0
+    return (yj >= 0) & (yj < h), dx, yj, max(0, -dx), min(w, w - dx), ach[k], ay, ao
+
+
+def _ray_step(kinv, dx, dy, step):
+    """``K^-1 (dx, dy, 0)`` rounded to the dtype of ``step`` (a 3-buffer): the loops stay in it."""
+    step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
+    step[1] = kinv[1, 0] * dx + kinv[1, 1] * dy
+    step[2] = kinv[2, 0] * dx + kinv[2, 1] * dy
+    return step[0], step[1], step[2]
+
+
 def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alpha, decay, plane_eps,
               ratio_max, conf_eps, out_d, out_cd):
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
@@ -177,23 +197,11 @@ def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alph
             num[x] = a_c * np.float64(ad[y, x])
             den[x] = a_c
         for k in range(nk):
-            dy = dys[k]
-            dx = dxs[k]
-            yj = y + dy
-            if yj < 0 or yj >= h:
+            exists, dx, yj, x0, x1, c, ay, ao = _span(k, y, h, w, dys, dxs, ach, aat)
+            if not exists:
                 continue  # the neighbour row does not exist: weight 0 in every sum
-            x0 = max(0, -dx)
-            x1 = min(w, w - dx)
-            c = ach[k]
-            ay = yj if aat[k] else y
-            ao = dx if aat[k] else 0
             # ray of j as r_i + K^-1 (dx, dy, 0), like the reference
-            step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
-            step[1] = kinv[1, 0] * dx + kinv[1, 1] * dy
-            step[2] = kinv[2, 0] * dx + kinv[2, 1] * dy
-            sx = step[0]
-            sy = step[1]
-            sz = step[2]
+            sx, sy, sz = _ray_step(kinv, dx, dys[k], step)
             # 0-based 1-D row slices: numba's negative-index wrap-around test on a signed
             # ``x + dx`` is a branch per load that kept LLVM from vectorising (4.7x, measured)
             j0 = x0 + dx
@@ -308,25 +316,12 @@ def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, foc
             scale[x] = sc
             dscale[x] = d_i * sc  # focal, or 0 without depth
         for k in range(nk):
-            dy = dys[k]
-            dx = dxs[k]
-            yj = y + dy
-            if yj < 0 or yj >= h:
+            exists, dx, yj, x0, x1, c, ay, ao = _span(k, y, h, w, dys, dxs, ach, aat)
+            if not exists:
                 continue
-            x0 = max(0, -dx)
-            x1 = min(w, w - dx)
-            c = ach[k]
-            ay = yj if aat[k] else y
-            ao = dx if aat[k] else 0
             j0 = x0 + dx
             j1 = x1 + dx
-            # r_j - r_i = K^-1 (dx, dy, 0)
-            step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
-            step[1] = kinv[1, 0] * dx + kinv[1, 1] * dy
-            step[2] = kinv[2, 0] * dx + kinv[2, 1] * dy
-            sx = step[0]
-            sy = step[1]
-            sz = step[2]
+            sx, sy, sz = _ray_step(kinv, dx, dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
             A = aff[c, ay, x0 + ao:x1 + ao]
             DJ = depth[yj, j0:j1]
             DI = depth[y, x0:x1]
@@ -602,6 +597,8 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
 
 if HAVE_NUMBA:
     _slopes = njit(cache=True, inline="always", error_model="numpy")(_slopes)
+    _span = njit(cache=True, inline="always", error_model="numpy")(_span)
+    _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _affinity_nb = _jit(_affinity_kernel)
     _d_nb = _jit(_d_kernel)
     _n_nb = _jit(_n_kernel)
