@@ -670,8 +670,24 @@ class CompactAffinity(NamedTuple):
     offsets: tuple
 
 
-def _batch_arrays(t: Tensor, np_dtype) -> list[np.ndarray]:
-    return [np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False)) for i in range(t.shape[0])]
+def _np_dtype(t: Tensor):
+    """The kernels' dtype for maps like ``t``: float64 stays, anything else runs in float32."""
+    return np.float64 if t.dtype == torch.float64 else np.float32
+
+
+def _item(t: Tensor, i: int, np_dtype) -> np.ndarray:
+    """Batch item ``i`` of ``t`` as a C-contiguous numpy array (a view where no copy is needed)."""
+    return np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False))
+
+
+def _stack(items: list, device) -> tuple[Tensor, ...]:
+    """Per batch item a sequence of kernel outputs -> one ``(B, C, H, W)`` tensor per output
+    (``(H, W)`` outputs get ``C = 1``)."""
+    out = []
+    for j in range(len(items[0])):
+        t = torch.stack([torch.from_numpy(it[j]) for it in items])
+        out.append((t[:, None] if t.dim() == 3 else t).to(device))
+    return tuple(out)
 
 
 def normals_from_depth_numba(depth: Tensor, weight: Tensor, image: Tensor, K: Tensor, offsets: Sequence[int],
@@ -685,28 +701,26 @@ def normals_from_depth_numba(depth: Tensor, weight: Tensor, image: Tensor, K: Te
         which :func:`solve_level_numba` reuses.
     """
     _require_numba()
-    np_dtype = np.float64 if depth.dtype == torch.float64 else np.float32
+    np_dtype = _np_dtype(depth)
     kinv_t = torch.linalg.inv(K.double())
     focal = torch.sqrt(K[:, 0, 0] * K[:, 1, 1])
     dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
-    maps, normals, supports = [], [], []
-    for i, (d, wt, img) in enumerate(zip(_batch_arrays(depth[:, 0], np_dtype), _batch_arrays(weight[:, 0], np_dtype),
-                                         _batch_arrays(image, np_dtype))):
-        aff = compact_affinity(img, offsets, sigma_spatial, sigma_color, dtype=np_dtype)
-        wt = np.where(d > 0, wt, 0).astype(np_dtype)
+    maps, outs = [], []
+    for i in range(depth.shape[0]):
+        d = _item(depth[:, 0], i, np_dtype)
+        aff = compact_affinity(_item(image, i, np_dtype), offsets, sigma_spatial, sigma_color, dtype=np_dtype)
+        wt = np.where(d > 0, _item(weight[:, 0], i, np_dtype), 0).astype(np_dtype)
         n = np.zeros((3,) + d.shape, np_dtype)
         n[2] = -1.0  # the fallback where the fit is singular
         sup = np.zeros_like(d)
-        kinv = kinv_t[i].detach().cpu().numpy().astype(np.float64)
+        kinv = kinv_t[i].detach().cpu().numpy()
         with _LAUNCH:
             _n_nb(d, wt, n, sup, n, sup, aff, ch, at_j, dys, dxs, kinv, float(focal[i]), 0.0, 1.0,
                   SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, True)
         maps.append(aff)
-        normals.append(torch.from_numpy(n))
-        supports.append(torch.from_numpy(sup))
-    dev = depth.device
-    return (torch.stack(normals).to(dev), torch.stack(supports)[:, None].to(dev),
-            CompactAffinity(maps, tuple(int(o) for o in offsets)))
+        outs.append((n, sup))
+    normal, support = _stack(outs, depth.device)
+    return normal, support, CompactAffinity(maps, tuple(int(o) for o in offsets))
 
 
 def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
@@ -723,14 +737,13 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
         depth, normal, conf_d, conf_n like the inputs (new tensors; inputs are not modified).
     """
     _require_numba()
-    b, _, h, w = depth.shape
-    np_dtype = np.float64 if depth.dtype == torch.float64 else np.float32
+    np_dtype = _np_dtype(depth)
     kinv_t = torch.linalg.inv(K.double())  # float64: tiles (shifted K) get the same rays to the last bit
     focal = torch.sqrt(K[:, 0, 0] * K[:, 1, 1])
-    outs_d, outs_n, outs_cd, outs_cn = [], [], [], []
-    for i in range(b):
+    outs = []
+    for i in range(depth.shape[0]):
         def arr(t: Tensor) -> np.ndarray:
-            return np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False))
+            return _item(t, i, np_dtype)
 
         d = arr(depth[:, 0]).copy()
         cd = arr(conf_d[:, 0]).copy()
@@ -747,7 +760,7 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
         else:
             aff = compact_affinity(arr(image), offsets, sigma_spatial, sigma_color, dtype=np_dtype)
             dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
-        kinv = kinv_t[i].detach().cpu().numpy().astype(np.float64)
+        kinv = kinv_t[i].detach().cpu().numpy()
         f = float(focal[i])
         if anchor == "initial":
             d0, cd0, n0, cn0 = arr(depth[:, 0]), arr(conf_d[:, 0]), arr(normal), arr(conf_n[:, 0])
@@ -765,18 +778,8 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
                 _n_nb(d, cd, n, cn, an, anc, aff, ch, at_j, dys, dxs, kinv, f, float(alpha), float(decay),
                       SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, False)
         del d_next, cd_next
-        outs_d.append(torch.from_numpy(d))
-        outs_n.append(torch.from_numpy(n))
-        outs_cd.append(torch.from_numpy(cd))
-        outs_cn.append(torch.from_numpy(cn))
-    dev = depth.device
-
-    def stack(xs: list[Tensor], one: bool) -> Tensor:
-        t = xs[0][None] if len(xs) == 1 else torch.stack(xs)
-        t = t[:, None] if one else t
-        return t.to(dev)
-
-    return stack(outs_d, True), stack(outs_n, False), stack(outs_cd, True), stack(outs_cn, True)
+        outs.append((d, n, cd, cn))
+    return _stack(outs, depth.device)
 
 
 def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, conf_n_c: Tensor, image_c: Tensor,
@@ -784,7 +787,7 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
                          ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`idnrefine.solver.pyramid.upsample_prior` in one pass (CPU, no gradient); same arguments."""
     _require_numba()
-    np_dtype = np.float64 if depth_c.dtype == torch.float64 else np.float32
+    np_dtype = _np_dtype(depth_c)
     kc, kf = torch.linalg.inv(K_c.double()), torch.linalg.inv(K_f.double())
     hf, wf = image_f.shape[-2:]
     wc = depth_c.shape[-1]
@@ -801,7 +804,7 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
     outs = []
     for i in range(depth_c.shape[0]):
         def arr(t: Tensor) -> np.ndarray:
-            return np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False))
+            return _item(t, i, np_dtype)
 
         d = np.empty((hf, wf), np_dtype)
         n = np.empty((3, hf, wf), np_dtype)
@@ -809,12 +812,11 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
         cn = np.empty((hf, wf), np_dtype)
         with _LAUNCH:
             _upsample_nb(arr(depth_c[:, 0]), arr(normal_c), arr(conf_d_c[:, 0]), arr(conf_n_c[:, 0]), arr(image_c),
-                         arr(image_f), kc[i].numpy(), kf[i].numpy(), float(sigma_color), float(max_color_exponent),
-                         PLANE_EPS, MAX_DEPTH_RATIO, ixs, wxs, d, n, cd, cn)
-        outs.append([torch.from_numpy(x) for x in (d, n, cd, cn)])
-    dev = depth_c.device
-    d, n, cd, cn = (torch.stack([o[j] for o in outs]).to(dev) for j in range(4))
-    return d[:, None], n, cd[:, None], cn[:, None]
+                         arr(image_f), kc[i].detach().cpu().numpy(), kf[i].detach().cpu().numpy(),
+                         float(sigma_color), float(max_color_exponent), PLANE_EPS, MAX_DEPTH_RATIO, ixs, wxs,
+                         d, n, cd, cn)
+        outs.append((d, n, cd, cn))
+    return _stack(outs, depth_c.device)
 
 
 def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
@@ -824,13 +826,12 @@ def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tens
     from idnrefine.solver.pyramid import SHARPNESS, next_size
 
     _require_numba()
-    np_dtype = np.float64 if depth.dtype == torch.float64 else np.float32
-    b, _, h, w = depth.shape
-    h2, w2 = next_size(h, w)
+    np_dtype = _np_dtype(depth)
+    h2, w2 = next_size(*depth.shape[-2:])
     outs = []
-    for i in range(b):
+    for i in range(depth.shape[0]):
         def arr(t: Tensor) -> np.ndarray:
-            return np.ascontiguousarray(t[i].detach().cpu().numpy().astype(np_dtype, copy=False))
+            return _item(t, i, np_dtype)
 
         img = arr(image)
         o = (np.empty((h2, w2), np_dtype), np.empty((3, h2, w2), np_dtype), np.empty((h2, w2), np_dtype),
@@ -838,10 +839,8 @@ def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tens
         with _LAUNCH:
             _downsample_nb(arr(depth[:, 0]), arr(normal), arr(conf_d[:, 0]), arr(conf_n[:, 0]), img, float(SHARPNESS),
                            *o)
-        outs.append([torch.from_numpy(x) for x in o])
-    dev = depth.device
-    d, n, cd, cn, im = (torch.stack([o[j] for o in outs]).to(dev) for j in range(5))
-    return d[:, None], n, cd[:, None], cn[:, None], im, scale_intrinsics(K, 0.5)
+        outs.append(o)
+    return (*_stack(outs, depth.device), scale_intrinsics(K, 0.5))
 
 
 def numba_available() -> bool:
