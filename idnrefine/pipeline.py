@@ -21,10 +21,11 @@ import torch
 
 from idnrefine import geometry
 from idnrefine.confidence.geometric import DEFAULT_TAU
-from idnrefine.confidence.hybrid import to_tensor, view_confidence
+from idnrefine.confidence.hybrid import view_confidence
 from idnrefine.confidence.views import select_source_views
 from idnrefine.errors import IdnError
 from idnrefine.io.view import Scene, View
+from idnrefine.tensors import map_tensor, matrix_tensor
 
 Progress = Callable[[str, int, int], None]
 
@@ -125,11 +126,11 @@ def refine_view(view: View, sources: Sequence[View], *, device: str | torch.devi
         raise IdnError(f"view {view.name} has no input depth")
     conf = view_confidence(view, sources, device=dev, tau=tau, rule=rule, k=k, unobserved=unobserved,
                            geometric=geometric)
-    d = to_tensor(view.depth, dev)
+    d = map_tensor(view.depth, dev)
     d = torch.where(geometry.valid_depth(d), d, torch.zeros_like(d))
-    n = None if view.normal is None else to_tensor(view.normal, dev)
-    img = to_tensor(view.image, dev)
-    K = to_tensor(view.K, dev)
+    n = None if view.normal is None else map_tensor(view.normal, dev)
+    img = map_tensor(view.image, dev)
+    K = matrix_tensor(view.K, dev)
     t1 = time.perf_counter()
     kwargs = {**SOLVER_DEFAULTS, **(solver_kwargs or {})}
     res = solve(d, n, img, K, conf.depth, conf.normal, iterations=iterations, **kwargs)

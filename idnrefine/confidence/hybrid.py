@@ -19,12 +19,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Sequence
 
-import numpy as np
 import torch
 
 from idnrefine import geometry
 from idnrefine.confidence.geometric import DEFAULT_TAU, geometric_confidence
 from idnrefine.io.view import View
+from idnrefine.tensors import map_tensor, matrix_tensor
 
 Tensor = torch.Tensor
 
@@ -61,16 +61,6 @@ def input_confidence(depth: Tensor, confidence: Tensor | None = None) -> Tensor:
     return torch.where(valid, c, torch.zeros_like(c))
 
 
-def to_tensor(a: np.ndarray, device: torch.device | str, dtype: torch.dtype = torch.float32) -> Tensor:
-    """numpy ``(H, W)``, ``(H, W, C)`` or ``(R, C)`` matrix -> torch ``(1, 1, H, W)``, ``(1, C, H, W)`` or ``(1, R, C)``."""
-    t = torch.as_tensor(np.ascontiguousarray(a), device=device).to(dtype)
-    if a.ndim == 2 and a.shape in ((3, 3), (4, 4)):
-        return t[None]
-    if a.ndim == 2:
-        return t[None, None]
-    return t.permute(2, 0, 1)[None]
-
-
 def view_confidence(view: View, sources: Sequence[View], *, device: torch.device | str = "cpu",
                     tau: float = DEFAULT_TAU, rule: str = "kth", k: int = 2, unobserved: float = 1.0,
                     max_normal_angle_deg: float = 30.0, free_space: bool = True,
@@ -89,9 +79,9 @@ def view_confidence(view: View, sources: Sequence[View], *, device: torch.device
     """
     if view.depth is None:
         raise ValueError(f"view {view.name} has no depth to judge")
-    d = to_tensor(view.depth, device)
-    c_in = input_confidence(d, None if view.confidence is None else to_tensor(view.confidence, device))
-    n = None if view.normal is None else to_tensor(view.normal, device)
+    d = map_tensor(view.depth, device)
+    c_in = input_confidence(d, None if view.confidence is None else map_tensor(view.confidence, device))
+    n = None if view.normal is None else map_tensor(view.normal, device)
     if geometric is None:
         geometric = view.meta.get("input") != "sparse"
     srcs = [s for s in sources if s.depth is not None]
@@ -100,11 +90,11 @@ def view_confidence(view: View, sources: Sequence[View], *, device: torch.device
         return HybridConfidence(c_in, None if n is None else c_in.clone(), c_in, ones,
                                 torch.zeros_like(d, dtype=torch.int64))
     g = geometric_confidence(
-        d, to_tensor(view.K, device), to_tensor(view.cam_from_world, device),
-        [to_tensor(s.depth, device) for s in srcs], [to_tensor(s.K, device) for s in srcs],
-        [to_tensor(s.cam_from_world, device) for s in srcs], tau=tau, rule=rule, k=k,
+        d, matrix_tensor(view.K, device), matrix_tensor(view.cam_from_world, device),
+        [map_tensor(s.depth, device) for s in srcs], [matrix_tensor(s.K, device) for s in srcs],
+        [matrix_tensor(s.cam_from_world, device) for s in srcs], tau=tau, rule=rule, k=k,
         unobserved=unobserved, normal=n,
-        src_normals=[None if s.normal is None else to_tensor(s.normal, device) for s in srcs],
+        src_normals=[None if s.normal is None else map_tensor(s.normal, device) for s in srcs],
         max_normal_angle_deg=max_normal_angle_deg, free_space=free_space)
     c_d = c_in * g.depth
     c_n = None if n is None or g.normal is None else c_in * g.normal

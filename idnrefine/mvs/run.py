@@ -34,6 +34,7 @@ from idnrefine.io.view import Scene, View
 from idnrefine.mvs.depth_range import auto_depth_range, range_candidates
 from idnrefine.mvs.predictor import Prediction, Predictor, load_predictor
 from idnrefine.mvs.views import select_sources
+from idnrefine.tensors import map_tensor, matrix_tensor
 
 Progress = Callable[[str, int, int], None]
 
@@ -79,10 +80,6 @@ def resize_view(view: View, max_size: int | None) -> View:
                                confidence=rs(view.confidence), gt_depth=rs(view.gt_depth))
 
 
-def _t(a: np.ndarray, device) -> torch.Tensor:
-    return torch.as_tensor(np.ascontiguousarray(a), dtype=torch.float32, device=device)
-
-
 def view_tensors(target: View, sources: Sequence[View], device="cpu") -> tuple[torch.Tensor, ...]:
     """Batched tensors of a target and its sources (sources resized to the target's size).
 
@@ -98,10 +95,10 @@ def view_tensors(target: View, sources: Sequence[View], device="cpu") -> tuple[t
             sx, sy = w / s.width, h / s.height
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
             K = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]]) @ K
-        imgs.append(_t(img, device).permute(2, 0, 1))
-        Ks.append(_t(K, device))
-        Ts.append(_t(s.cam_from_world @ np.linalg.inv(target.cam_from_world), device))
-    return (_t(target.image, device).permute(2, 0, 1)[None], torch.stack(imgs)[None], _t(target.K, device)[None],
+        imgs.append(map_tensor(img, device)[0])
+        Ks.append(matrix_tensor(K, device)[0])
+        Ts.append(matrix_tensor(s.cam_from_world @ np.linalg.inv(target.cam_from_world), device)[0])
+    return (map_tensor(target.image, device), torch.stack(imgs)[None], matrix_tensor(target.K, device),
             torch.stack(Ks)[None], torch.stack(Ts)[None])
 
 

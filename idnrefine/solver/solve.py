@@ -31,6 +31,7 @@ from idnrefine.geometry import default_normal, norm3, normals_from_depth, rays, 
 from idnrefine.solver.affinity import MAX_COLOR_EXPONENT, bilateral_affinity
 from idnrefine.solver.pyramid import downsample, upsample_prior, want_coarser
 from idnrefine.solver.steps import d_step, n_step
+from idnrefine.tensors import map_tensor, matrix_tensor
 
 Tensor = torch.Tensor
 
@@ -256,16 +257,6 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
                        levels=n_levels)
 
 
-def _to_tensor(x: Any, device, dtype, kind: str) -> Tensor:
-    t = torch.as_tensor(np.asarray(x), device=device)
-    t = t.to(dtype)
-    if kind == "map1":  # (H,W) -> (1,1,H,W)
-        return t[None, None]
-    if kind == "map3":  # (H,W,3) -> (1,3,H,W)
-        return t.permute(2, 0, 1)[None]
-    return t[None]  # K (3,3) -> (1,3,3)
-
-
 def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: int = 10,
           offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
           sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
@@ -310,12 +301,12 @@ def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: 
     dev = torch.device(device or "cpu")
     dtype = torch.float64 if np.asarray(depth).dtype == np.float64 else torch.float32
     res = solve_torch(
-        _to_tensor(depth, dev, dtype, "map1"),
-        None if normal is None else _to_tensor(normal, dev, dtype, "map3"),
-        _to_tensor(image, dev, dtype, "map3"),
-        _to_tensor(K, dev, dtype, "K"),
-        _to_tensor(conf_depth, dev, dtype, "map1"),
-        None if conf_normal is None else _to_tensor(conf_normal, dev, dtype, "map1"),
+        map_tensor(depth, dev, dtype),
+        None if normal is None else map_tensor(normal, dev, dtype),
+        map_tensor(image, dev, dtype),
+        matrix_tensor(K, dev, dtype),
+        map_tensor(conf_depth, dev, dtype),
+        None if conf_normal is None else map_tensor(conf_normal, dev, dtype),
         **kw)
     return SolveResult(depth=res.depth[0, 0].cpu().numpy(), normal=res.normal[0].permute(1, 2, 0).cpu().numpy(),
                        confidence=res.confidence[0, 0].cpu().numpy(),

@@ -29,8 +29,9 @@ import numpy as np
 import torch
 
 from idnrefine.solver.pyramid import downsample, want_coarser
-from idnrefine.solver.solve import (SolveResult, _clean, _initial_normals, _solve_level, _to_tensor, resolve_backend,
+from idnrefine.solver.solve import (SolveResult, _clean, _initial_normals, _solve_level, resolve_backend,
                                     take_prior)
+from idnrefine.tensors import map_tensor, matrix_tensor
 
 Tensor = torch.Tensor
 
@@ -129,12 +130,12 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
     if numpy_in:
         dt = torch.float64 if np.asarray(depth).dtype == np.float64 else torch.float32
         dev = torch.device("cpu")
-        depth = _to_tensor(depth, dev, dt, "map1")
-        normal = None if normal is None else _to_tensor(normal, dev, dt, "map3")
-        image = _to_tensor(image, dev, dt, "map3")
-        K = _to_tensor(K, dev, dt, "K")
-        conf_depth = _to_tensor(conf_depth, dev, dt, "map1")
-        conf_normal = None if conf_normal is None else _to_tensor(conf_normal, dev, dt, "map1")
+        depth = map_tensor(depth, dev, dt)
+        normal = None if normal is None else map_tensor(normal, dev, dt)
+        image = map_tensor(image, dev, dt)
+        K = matrix_tensor(K, dev, dt)
+        conf_depth = map_tensor(conf_depth, dev, dt)
+        conf_normal = None if conf_normal is None else map_tensor(conf_normal, dev, dt)
     if depth.dim() != 4 or depth.shape[0] != 1 or depth.shape[1] != 1:
         raise ValueError(f"solve_tiled takes one view: depth (1,1,H,W), got {tuple(depth.shape)}")
     if anchor not in ("current", "initial"):
