@@ -34,7 +34,7 @@ sys.path.insert(0, str(ROOT))
 from idnrefine.evaluation.metrics import aggregate, depth_metrics  # noqa: E402
 from idnrefine.io.posed import read_posed  # noqa: E402
 from idnrefine.mvs.predictor import PlaneSweepPredictor, load_predictor  # noqa: E402
-from idnrefine.mvs.run import plan_views, predict_view, refine_prediction  # noqa: E402
+from idnrefine.mvs.run import CONSISTENCY_VIEWS, plan_views, predict_view, refine_prediction  # noqa: E402
 
 KEYS = ("abs_rel", "abs_diff", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3", "completeness")
 
@@ -51,7 +51,7 @@ def tuning(n: int) -> list[int]:
 
 def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
              cache: Path | None = None) -> tuple[dict, dict, dict, float, float]:
-    plan = plan_views(scene, targets, num_source_views=num_sources, consistency_views=2)
+    plan = plan_views(scene, targets, num_source_views=num_sources, consistency_views=CONSISTENCY_VIEWS)
     by = {v.name: v for v in scene.views}
     initial, t_pred = {}, []
     for name in plan.sources:

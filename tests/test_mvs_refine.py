@@ -94,3 +94,31 @@ def test_mvs_confidence_rejects_points_no_neighbour_sees(room):
     # everything strict rejects, neutral trusted; what strict keeps is the same as neutral's
     assert (neutral["conf_depth"][unjudged] >= MIN_CONFIDENCE).mean() > 0.95
     assert np.allclose(strict["conf_depth"][~unjudged], neutral["conf_depth"][~unjudged])
+
+
+def test_a_pixel_passes_if_one_consistency_view_agrees(room):
+    """The reason for a third consistency view: one neighbour that contradicts correct depth (its own
+    depth is off) must not reject it while another neighbour confirms it."""
+    t, a, b = room.views[1], room.views[0], room.views[2]
+    d = t.gt_depth.astype(np.float32)
+    initial = {"depth": d, "normal": np.tile(np.float32([0, 0, -1]), d.shape + (1,)),
+               "confidence": np.ones_like(d)}
+    wrong = dataclasses.replace(a, depth=(a.gt_depth * 1.3).astype(np.float32))
+    right = dataclasses.replace(b, depth=b.gt_depth.astype(np.float32))
+    only_wrong = refine_prediction(t, initial, [wrong], iterations=2)["conf_depth"]
+    both = refine_prediction(t, initial, [wrong, right], iterations=2)["conf_depth"]
+    seen = refine_prediction(t, initial, [right], iterations=2)["conf_depth"] > 0
+    assert seen.mean() > 0.5
+    assert (only_wrong[seen] > 0).mean() < 0.05
+    assert (both[seen] > 0).mean() > 0.95
+
+
+def test_plan_checks_each_target_against_three_of_its_sources():
+    from idnrefine.mvs.run import CONSISTENCY_VIEWS, plan_views
+
+    scene = make_demo_scene(4, num_views=5, width=96, height=72, num_points=10).scene
+    plan = plan_views(scene, scene.views[1:3], num_source_views=4)
+    assert CONSISTENCY_VIEWS == 3
+    for v in scene.views[1:3]:
+        assert plan.consistency[v.name] == plan.sources[v.name][:3]
+        assert all(n in plan.sources for n in plan.consistency[v.name])  # each gets a prediction

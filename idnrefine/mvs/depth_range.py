@@ -24,6 +24,12 @@ from idnrefine.io.view import Scene, View
 #: near end matters most: texture-less floors close to the camera give few features; the far end is
 #: cheap because planes are uniform in inverse depth)
 NEAR_MARGIN, FAR_MARGIN = 2.0, 1.25
+#: percentile of the measured depths taken as the range's ends (``q`` and ``100 - q``), ignoring a few
+#: mis-triangulated points. A lower percentile or wider margins cover the rare near object (3 of 138
+#: tuning frames of hololens-000 have depth below the near end) but give texture-poor pixels false
+#: near minima on the others: 1st percentile 0.077 -> 0.090 Abs Rel after the solver, near x3 / far
+#: x1.5 0.080 -> 0.093, far x1.5 alone 0.077 -> 0.082 (16 tuning frames, docs/mvs.md)
+RANGE_PERCENTILE = 2.0
 #: the assumption of rule 4, in units of the target-source baseline
 ASSUMED_NEAR, ASSUMED_FAR = 2.0, 100.0
 #: minimum number of triangulated points for rule 3 to be trusted
@@ -43,7 +49,7 @@ def range_from_points(view: View, scene: Scene) -> tuple[float, float, float] | 
     z = z[np.isfinite(z) & (z > 0)]
     if z.size < MIN_POINTS:
         return None
-    return (*_widen(*np.percentile(z, [2, 98])), float(np.median(z)))
+    return (*_widen(*np.percentile(z, [RANGE_PERCENTILE, 100 - RANGE_PERCENTILE])), float(np.median(z)))
 
 
 def _gray(img: np.ndarray) -> np.ndarray:
@@ -102,7 +108,7 @@ def auto_depth_range(target: View, sources: list[View], scene: Scene) -> tuple[t
         return r, "sparse-points"
     z = np.concatenate([triangulate_depths(target, s) for s in sources[:2]]) if sources else np.zeros(0)
     if z.size >= MIN_POINTS:
-        return (*_widen(*np.percentile(z, [2, 98])), float(np.median(z))), "triangulated"
+        return (*_widen(*np.percentile(z, [RANGE_PERCENTILE, 100 - RANGE_PERCENTILE])), float(np.median(z))), "triangulated"
     if sources:
         base = float(np.linalg.norm(target.center - sources[0].center))
     else:

@@ -61,6 +61,16 @@ UNOBSERVED = 0.0
 #: (median 3-4 % on hololens-000), so 2 % would distrust correct depth.
 MVS_TAU = 0.05
 
+#: how many of a target's source views its depth is checked against (a pixel passes if one agrees).
+#: 3 rather than 2: a third view judges pixels the first two cannot see and rescues correct depth
+#: that one noisy neighbour contradicts. 16 tuning frames of hololens-000 (3 sources): Abs Rel / δ1
+#: after the solver 0.080 / 0.904 -> 0.077 / 0.911; 7 tuning frames whose depth leaves the triangulated
+#: range: 0.081 / 0.908 -> 0.081 / 0.914. Requiring 2 of the 3 to agree: 0.084 / 0.894. On the held-back
+#: frames it helps 13 of 15 views (0.092 -> 0.089) and hurts one whose depth lies outside the swept
+#: range (docs/mvs.md). In a run over a whole sequence the extra views are targets anyway, so it
+#: costs a check, not a prediction.
+CONSISTENCY_VIEWS = 3
+
 
 def _noop(stage: str, done: int, total: int) -> None:
     pass
@@ -234,7 +244,7 @@ class ViewPlan:
 
 
 def plan_views(scene: Scene, targets: Sequence[View], *, depth_range: tuple[float, float] | None = None,
-               num_source_views: int = 3, consistency_views: int = 2, progress: Progress | None = None) -> ViewPlan:
+               num_source_views: int = 3, consistency_views: int = CONSISTENCY_VIEWS, progress: Progress | None = None) -> ViewPlan:
     """Depth ranges, source views and consistency views for ``targets``.
 
     The selector judges overlap from a view's depth range, so ranges come first: the user's, or one
@@ -291,7 +301,7 @@ def plan_views(scene: Scene, targets: Sequence[View], *, depth_range: tuple[floa
 def run_mvs(input: str | Path, out: str | Path, *, predictor: Predictor | None = None,
             weights: str | Path | None = None, num_source_views: int = 3,
             depth_range: tuple[float, float] | None = None, max_image_size: int | None = None,
-            device: str = "cpu", iterations: int = 10, consistency_views: int = 2, targets: Sequence[str | int] | None = None,
+            device: str = "cpu", iterations: int = 10, consistency_views: int = CONSISTENCY_VIEWS, targets: Sequence[str | int] | None = None,
             every: int = 1, frames: Sequence[str | int] | None = None, layout: str = "auto", overwrite: bool = False,
             formats: Sequence[str] = ("png",), progress: Progress | None = None) -> dict:
     """Dense depth + normals + confidence for posed images, refined by the solver.
@@ -306,7 +316,8 @@ def run_mvs(input: str | Path, out: str | Path, *, predictor: Predictor | None =
         max_image_size: longer image side to work at (None: as given).
         iterations: solver iterations.
         consistency_views: how many of a target's source views also get a depth prediction that the
-            target's depth is checked against (multi-view consistency; 0 disables it).
+            target's depth is checked against (multi-view consistency, :data:`CONSISTENCY_VIEWS`; 0
+            disables it; at most ``num_source_views``).
         targets: target view names / stems / indices (default: every ``every``-th view).
         frames: restrict which frames of a posed folder are read at all (sources come only from these).
         layout: ``auto`` (detect), ``colmap`` or a posed layout of :func:`idnrefine.io.posed.read_posed`.
