@@ -9,6 +9,10 @@ chosen on; ``--frames 16`` there is the tuning set of docs/mvs.md).
 
     python benchmarks/mvs.py [--data ../shared/data/hololens-000] [--frames 15] [--sources 3]
                              [--weights PATH] [--threads 2] [--split held-back|tuning]
+                             [--names 13,181,...] [--consistency-views 3] [--cut 0.4] [--tau 0.05]
+                             [--near-margin 2] [--far-margin 1.25] [--range-percentile 2] [--coarse-planes 64]
+
+The last switches reproduce the experiments of docs/mvs.md (defaults: the shipped settings).
 
 Prints a markdown table. Metrics: :func:`idnrefine.evaluation.metrics.depth_metrics` (pixel-weighted
 mean over views via ``aggregate``); initial depth is evaluated where the predictor gives depth; the
@@ -33,8 +37,11 @@ sys.path.insert(0, str(ROOT))
 
 from idnrefine.evaluation.metrics import aggregate, depth_metrics  # noqa: E402
 from idnrefine.io.posed import read_posed  # noqa: E402
+from idnrefine.mvs import depth_range  # noqa: E402
+from idnrefine.mvs.planesweep import PlaneSweepConfig  # noqa: E402
 from idnrefine.mvs.predictor import PlaneSweepPredictor, load_predictor  # noqa: E402
-from idnrefine.mvs.run import CONSISTENCY_VIEWS, plan_views, predict_view, refine_prediction  # noqa: E402
+from idnrefine.mvs.run import (CONSISTENCY_VIEWS, MIN_CONFIDENCE, MVS_TAU, plan_views, predict_view,  # noqa: E402
+                               refine_prediction)
 
 KEYS = ("abs_rel", "abs_diff", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3", "completeness")
 
@@ -50,8 +57,9 @@ def tuning(n: int) -> list[int]:
 
 
 def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
-             cache: Path | None = None) -> tuple[dict, dict, dict, float, float]:
-    plan = plan_views(scene, targets, num_source_views=num_sources, consistency_views=CONSISTENCY_VIEWS)
+             cache: Path | None = None, consistency_views: int = CONSISTENCY_VIEWS,
+             cut: float = MIN_CONFIDENCE, tau: float = MVS_TAU) -> tuple[dict, dict, dict, float, float]:
+    plan = plan_views(scene, targets, num_source_views=num_sources, consistency_views=consistency_views)
     by = {v.name: v for v in scene.views}
     initial, t_pred = {}, []
     for name in plan.sources:
@@ -72,7 +80,7 @@ def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
     for v in targets:
         t0 = time.time()
         nbs = [dataclasses.replace(by[n], depth=initial[n]["depth"]) for n in plan.consistency[v.name]]
-        r = refine_prediction(v, initial[v.name], nbs, iterations=iterations)
+        r = refine_prediction(v, initial[v.name], nbs, iterations=iterations, min_confidence=cut, tau=tau)
         t_ref.append(time.time() - t0)
         rows_a.append(depth_metrics(initial[v.name]["depth"], v.gt_depth))
         # for reference: the initial depth where the predictor's own confidence is >= 0.5
@@ -94,8 +102,18 @@ def main() -> None:
     ap.add_argument("--cache", default=None, help="keep initial predictions here (rerun the solver stage only)")
     ap.add_argument("--split", choices=("held-back", "tuning"), default="held-back",
                     help="held-back: the last quarter (the reported figure); tuning: the first three quarters")
+    ap.add_argument("--names", default="", help="comma-separated frame numbers as targets instead of --frames")
+    ap.add_argument("--consistency-views", type=int, default=CONSISTENCY_VIEWS)
+    ap.add_argument("--cut", type=float, default=MIN_CONFIDENCE, help="hybrid confidence cut")
+    ap.add_argument("--tau", type=float, default=MVS_TAU, help="relative tolerance of the consistency check")
+    ap.add_argument("--near-margin", type=float, default=depth_range.NEAR_MARGIN)
+    ap.add_argument("--far-margin", type=float, default=depth_range.FAR_MARGIN)
+    ap.add_argument("--range-percentile", type=float, default=depth_range.RANGE_PERCENTILE)
+    ap.add_argument("--coarse-planes", type=int, default=None, help="planes of the plane sweep's first stage")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    depth_range.NEAR_MARGIN, depth_range.FAR_MARGIN = args.near_margin, args.far_margin
+    depth_range.RANGE_PERCENTILE = args.range_percentile
 
     full = read_posed(args.data)
     idx = (held_back if args.split == "held-back" else tuning)(len(full.views))
@@ -103,8 +121,15 @@ def main() -> None:
     # evenly spaced targets, away from the quarter's ends so every target has neighbours both sides
     pick = np.linspace(2, len(scene.views) - 3, args.frames).round().astype(int)
     targets = [scene.views[i] for i in pick]
+    if args.names:
+        want = {int(x) for x in args.names.split(",")}
+        targets = [v for v in scene.views if Path(v.name).stem.isdigit() and int(Path(v.name).stem) in want]
 
-    predictors = [] if args.no_planesweep else [("plane sweep (built-in)", PlaneSweepPredictor())]
+    cfg = PlaneSweepConfig()
+    if args.coarse_planes:
+        cfg = dataclasses.replace(cfg, stages=(dataclasses.replace(cfg.stages[0], planes=args.coarse_planes),
+                                               *cfg.stages[1:]))
+    predictors = [] if args.no_planesweep else [("plane sweep (built-in)", PlaneSweepPredictor(cfg))]
     if args.weights:
         predictors.append((f"network ({Path(args.weights).name})", load_predictor(args.weights)))
     print(f"hololens-000 {args.split} frames {scene.views[0].name}..{scene.views[-1].name}: "
@@ -113,7 +138,8 @@ def main() -> None:
     print("|" + "---|" * (len(KEYS) + 3))
     for label, pred in predictors:
         cache = None if args.cache is None else Path(args.cache) / label.split()[0]
-        a, f, b, tp, tr = evaluate(pred, scene, targets, args.sources, args.iterations, cache)
+        a, f, b, tp, tr = evaluate(pred, scene, targets, args.sources, args.iterations, cache,
+                                   args.consistency_views, args.cut, args.tau)
         print(f"| {label} | (a) initial | " + " | ".join(f"{a[k]:.3f}" for k in KEYS) + f" | {tp:.1f} |", flush=True)
         print(f"| {label} | initial, conf >= 0.5 | " + " | ".join(f"{f[k]:.3f}" for k in KEYS) + " | |", flush=True)
         print(f"| {label} | (b) + solver | " + " | ".join(f"{b[k]:.3f}" for k in KEYS) + f" | {tp + tr:.1f} |", flush=True)
