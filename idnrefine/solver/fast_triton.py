@@ -54,28 +54,41 @@ if HAVE_TRITON:
         return a, b
 
     @triton.jit
+    def _pixel_block(H, W, BLOCK: tl.constexpr):
+        """This program's ``BLOCK`` flat pixel indices, their mask, rows, columns and ``H * W``."""
+        p = tl.program_id(0) * BLOCK + tl.arange(0, BLOCK)
+        HW = H * W
+        return p, p < HW, p // W, p % W, HW
+
+    @triton.jit
+    def _load_kinv(kinv):
+        """The nine entries of the row-major ``K^-1``."""
+        return (tl.load(kinv + 0), tl.load(kinv + 1), tl.load(kinv + 2), tl.load(kinv + 3), tl.load(kinv + 4),
+                tl.load(kinv + 5), tl.load(kinv + 6), tl.load(kinv + 7), tl.load(kinv + 8))
+
+    @triton.jit
+    def _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, xf, yf):
+        """``K^-1 (x, y, 1)``."""
+        return k00 * xf + k01 * yf + k02, k10 * xf + k11 * yf + k12, k20 * xf + k21 * yf + k22
+
+    @triton.jit
+    def _neighbour(k, dxs, dys, aff, p, m, y, x, H, W, HW):
+        """Neighbour ``k`` of each pixel: its offset, position, flat index, whether it lies inside
+        the image (pixels outside get weight 0) and the affinity to it."""
+        dy = tl.load(dys + k)
+        dx = tl.load(dxs + k)
+        yj = y + dy
+        xj = x + dx
+        inside = m & (yj >= 0) & (yj < H) & (xj >= 0) & (xj < W)
+        a = tl.load(aff + k * HW + p, mask=inside, other=0.0)
+        return dx, dy, xj, yj, yj * W + xj, inside, a
+
+    @triton.jit
     def _d_kernel(depth, normal, cd, cn, ad, ac, aff, dys, dxs, kinv, H, W, NK, alpha, decay, plane_eps,
                   ratio_max, conf_eps, out_d, out_cd, BLOCK: tl.constexpr):
-        pid = tl.program_id(0)
-        p = pid * BLOCK + tl.arange(0, BLOCK)
-        HW = H * W
-        m = p < HW
-        y = p // W
-        x = p % W
-        xf = x.to(tl.float32)
-        yf = y.to(tl.float32)
-        k00 = tl.load(kinv + 0)
-        k01 = tl.load(kinv + 1)
-        k02 = tl.load(kinv + 2)
-        k10 = tl.load(kinv + 3)
-        k11 = tl.load(kinv + 4)
-        k12 = tl.load(kinv + 5)
-        k20 = tl.load(kinv + 6)
-        k21 = tl.load(kinv + 7)
-        k22 = tl.load(kinv + 8)
-        rx = k00 * xf + k01 * yf + k02
-        ry = k10 * xf + k11 * yf + k12
-        rz = k20 * xf + k21 * yf + k22
+        p, m, y, x, HW = _pixel_block(H, W, BLOCK)
+        k00, k01, k02, k10, k11, k12, k20, k21, k22 = _load_kinv(kinv)
+        rx, ry, rz = _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, x.to(tl.float32), y.to(tl.float32))
         lim = -plane_eps * tl.sqrt(tl.maximum(rx * rx + ry * ry + rz * rz, 1e-20))
         a_c = alpha * tl.load(ac + p, mask=m, other=0.0)
         num = a_c * tl.load(ad + p, mask=m, other=0.0)
@@ -87,13 +100,7 @@ if HAVE_TRITON:
         fb_vouch = tl.zeros([BLOCK], dtype=tl.float32)
         rmin = 1.0 / ratio_max
         for k in range(NK):
-            dy = tl.load(dys + k)
-            dx = tl.load(dxs + k)
-            yj = y + dy
-            xj = x + dx
-            inside = m & (yj >= 0) & (yj < H) & (xj >= 0) & (xj < W)
-            j = yj * W + xj
-            a = tl.load(aff + k * HW + p, mask=inside, other=0.0)
+            dx, dy, xj, yj, j, inside, a = _neighbour(k, dxs, dys, aff, p, m, y, x, H, W, HW)
             d_j = tl.load(depth + j, mask=inside, other=0.0)
             nx = tl.load(normal + j, mask=inside, other=0.0)
             ny = tl.load(normal + HW + j, mask=inside, other=0.0)
@@ -139,26 +146,9 @@ if HAVE_TRITON:
     @triton.jit
     def _n_kernel(depth, cd, normal, cn, an, anc, aff, dys, dxs, kinv, H, W, NK, focal, alpha, decay, limit,
                   rel_eps, fit_spread, conf_eps, BLOCK: tl.constexpr):
-        pid = tl.program_id(0)
-        p = pid * BLOCK + tl.arange(0, BLOCK)
-        HW = H * W
-        m = p < HW
-        y = p // W
-        x = p % W
-        xf = x.to(tl.float32)
-        yf = y.to(tl.float32)
-        k00 = tl.load(kinv + 0)
-        k01 = tl.load(kinv + 1)
-        k02 = tl.load(kinv + 2)
-        k10 = tl.load(kinv + 3)
-        k11 = tl.load(kinv + 4)
-        k12 = tl.load(kinv + 5)
-        k20 = tl.load(kinv + 6)
-        k21 = tl.load(kinv + 7)
-        k22 = tl.load(kinv + 8)
-        rx = k00 * xf + k01 * yf + k02
-        ry = k10 * xf + k11 * yf + k12
-        rz = k20 * xf + k21 * yf + k22
+        p, m, y, x, HW = _pixel_block(H, W, BLOCK)
+        k00, k01, k02, k10, k11, k12, k20, k21, k22 = _load_kinv(kinv)
+        rx, ry, rz = _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, x.to(tl.float32), y.to(tl.float32))
         d_i = tl.load(depth + p, mask=m, other=0.0)
         valid = d_i > 0.0
         px = d_i * rx
@@ -174,20 +164,13 @@ if HAVE_TRITON:
         sw = tl.zeros([BLOCK], dtype=tl.float32)
         total = tl.zeros([BLOCK], dtype=tl.float32)
         for k in range(NK):
-            dy = tl.load(dys + k)
-            dx = tl.load(dxs + k)
-            yj = y + dy
-            xj = x + dx
-            inside = m & (yj >= 0) & (yj < H) & (xj >= 0) & (xj < W)
-            j = yj * W + xj
-            a = tl.load(aff + k * HW + p, mask=inside, other=0.0)
+            dx, dy, xj, yj, j, inside, a = _neighbour(k, dxs, dys, aff, p, m, y, x, H, W, HW)
             wk = tl.load(cd + j, mask=inside, other=0.0) * a
             d_j = tl.load(depth + j, mask=inside, other=0.0)
-            xjf = xj.to(tl.float32)
-            yjf = yj.to(tl.float32)
-            dp = (d_j * (k00 * xjf + k01 * yjf + k02) - px) * scale
-            dq = (d_j * (k10 * xjf + k11 * yjf + k12) - py) * scale
-            dz = (d_j * (k20 * xjf + k21 * yjf + k22) - pz) * scale
+            qx, qy, qz = _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, xj.to(tl.float32), yj.to(tl.float32))
+            dp = (d_j * qx - px) * scale
+            dq = (d_j * qy - py) * scale
+            dz = (d_j * qz - pz) * scale
             s11 += wk * dp * dp
             s12 += wk * dp * dq
             s22 += wk * dq * dq
