@@ -298,16 +298,21 @@ def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: 
               prior_weight=prior_weight, reach=reach, backend=backend)
     if isinstance(depth, torch.Tensor):
         return solve_torch(depth, normal, image, K, conf_depth, conf_normal, **kw)
-    dev = torch.device(device or "cpu")
+    res = solve_torch(*batch_of_one(depth, normal, image, K, conf_depth, conf_normal, device or "cpu"), **kw)
+    return numpy_result(res)
+
+
+def batch_of_one(depth, normal, image, K, conf_depth, conf_normal, device) -> tuple[Tensor | None, ...]:
+    """numpy inputs of :func:`solve` as torch batches of one, float64 if ``depth`` is, else float32."""
+    dev = torch.device(device)
     dtype = torch.float64 if np.asarray(depth).dtype == np.float64 else torch.float32
-    res = solve_torch(
-        map_tensor(depth, dev, dtype),
-        None if normal is None else map_tensor(normal, dev, dtype),
-        map_tensor(image, dev, dtype),
-        matrix_tensor(K, dev, dtype),
-        map_tensor(conf_depth, dev, dtype),
-        None if conf_normal is None else map_tensor(conf_normal, dev, dtype),
-        **kw)
+    return (map_tensor(depth, dev, dtype), None if normal is None else map_tensor(normal, dev, dtype),
+            map_tensor(image, dev, dtype), matrix_tensor(K, dev, dtype), map_tensor(conf_depth, dev, dtype),
+            None if conf_normal is None else map_tensor(conf_normal, dev, dtype))
+
+
+def numpy_result(res: SolveResult) -> SolveResult:
+    """Batch item 0 of a torch :class:`SolveResult` as numpy ``(H, W)`` / ``(H, W, 3)`` arrays."""
     return SolveResult(depth=res.depth[0, 0].cpu().numpy(), normal=res.normal[0].permute(1, 2, 0).cpu().numpy(),
                        confidence=res.confidence[0, 0].cpu().numpy(),
                        confidence_normal=res.confidence_normal[0, 0].cpu().numpy(), levels=res.levels)

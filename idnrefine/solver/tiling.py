@@ -25,13 +25,11 @@ from __future__ import annotations
 import math
 from typing import Any, Sequence
 
-import numpy as np
 import torch
 
 from idnrefine.solver.pyramid import downsample, want_coarser
-from idnrefine.solver.solve import (SolveResult, _clean, _initial_normals, _solve_level, resolve_backend,
-                                    take_prior)
-from idnrefine.tensors import map_tensor, matrix_tensor
+from idnrefine.solver.solve import (SolveResult, _clean, _initial_normals, _solve_level, batch_of_one, numpy_result,
+                                    resolve_backend, take_prior)
 
 Tensor = torch.Tensor
 
@@ -128,14 +126,8 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
         raise ValueError(f"tile must be an even size >= 2, got {tile}")
     numpy_in = not isinstance(depth, torch.Tensor)
     if numpy_in:
-        dt = torch.float64 if np.asarray(depth).dtype == np.float64 else torch.float32
-        dev = torch.device("cpu")
-        depth = map_tensor(depth, dev, dt)
-        normal = None if normal is None else map_tensor(normal, dev, dt)
-        image = map_tensor(image, dev, dt)
-        K = matrix_tensor(K, dev, dt)
-        conf_depth = map_tensor(conf_depth, dev, dt)
-        conf_normal = None if conf_normal is None else map_tensor(conf_normal, dev, dt)
+        depth, normal, image, K, conf_depth, conf_normal = batch_of_one(depth, normal, image, K, conf_depth,
+                                                                        conf_normal, "cpu")
     if depth.dim() != 4 or depth.shape[0] != 1 or depth.shape[1] != 1:
         raise ValueError(f"solve_tiled takes one view: depth (1,1,H,W), got {tuple(depth.shape)}")
     if anchor not in ("current", "initial"):
@@ -226,9 +218,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
                       levels=len(pyramid))
     if not numpy_in:
         return res
-    return SolveResult(depth=res.depth[0, 0].numpy(), normal=res.normal[0].permute(1, 2, 0).numpy(),
-                       confidence=res.confidence[0, 0].numpy(), confidence_normal=res.confidence_normal[0, 0].numpy(),
-                       levels=res.levels)
+    return numpy_result(res)
 
 
 def _tile_pixels(h: int, w: int, budget: int, itemsize: int) -> int:
