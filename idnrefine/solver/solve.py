@@ -215,6 +215,12 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
 
     # level 0 is the input resolution; estimated normals are re-fitted on every level, where
     # pooled sparse points are dense enough to fit planes
+    if backend == "numba":
+        from idnrefine.solver import fast
+
+        down = fast.downsample_numba
+    else:
+        down = downsample
     pyramid = []
     d, n, cd, cn, img, k = depth, normal, conf_d, conf_n, image, K
     while True:
@@ -232,12 +238,6 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
             more = want_coarser(strong, reach * max(int(o) for o in offsets))
         if not more:
             break
-        if backend == "numba":
-            from idnrefine.solver import fast
-
-            down = fast.downsample_numba
-        else:
-            down = downsample
         d, n, cd, cn, img, k = down(d, n, cd, cn, img, k)
     n_levels = len(pyramid)
 
