@@ -474,18 +474,20 @@ def run_colmap(workspace: str | Path, out: str | Path, *, input: str = "auto", d
 
         # one view is written in the background while the next is refined; at most one write is in
         # flight (memory stays bounded) and a view counts as finished once its files are written
+        def settle(pending) -> None:  # wait for a submitted write, then count its view
+            if pending is not None:
+                future, name, stats = pending
+                future.result()
+                finished(name, stats)
+
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="idnrefine-write") as writer:
             pending = None
             for job in jobs:
                 say("refine", len(skipped) + len(done_now), n)
                 stats, write = compute_view(job, scene)
-                if pending is not None:
-                    pending[0].result()
-                    finished(pending[1], pending[2])
+                settle(pending)
                 pending = (writer.submit(write), job.name, stats)
-            if pending is not None:
-                pending[0].result()
-                finished(pending[1], pending[2])
+            settle(pending)
     elif jobs:
         from idnrefine import parallel
 
