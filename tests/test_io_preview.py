@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, depth_range,
-                                  preview_strip, save_png)
+                                  preview_strip, save_png, strip_range)
 
 
 def test_colorize_depth_range_and_missing():
@@ -77,6 +77,15 @@ def test_strip_is_scaled_to_max_width_and_reuses_panels():
     red[..., 0] = 255
     s = preview_strip(img, None, depth, normal, np.ones((h, w), np.float32), coloured=(red, red, red))
     np.testing.assert_array_equal(s[:, 2 * w:, 0], 255)
+    # the caller's range (the one its coloured panels used) is the strip's own default
+    given = preview_strip(img, None, depth, normal, np.ones((h, w), np.float32), rng=strip_range(depth, None))
+    np.testing.assert_array_equal(given, full)
+
+
+def test_strip_range_falls_back_to_the_input_depth():
+    depth_in = np.linspace(1.0, 3.0, 100).reshape(10, 10)
+    assert strip_range(np.zeros((10, 10)), depth_in) == depth_range(depth_in)
+    assert strip_range(None, None) == (0.0, 1.0)
 
 
 def test_save_png_rgb_order(tmp_path):

@@ -80,19 +80,26 @@ def colorize_confidence(conf: np.ndarray) -> np.ndarray:
 STRIP_MAX_WIDTH = 2000
 
 
+def strip_range(depth: np.ndarray | None, input_depth: np.ndarray | None) -> tuple[float, float]:
+    """The one depth range of a view's previews: robust range of ``depth``, else of ``input_depth``."""
+    return depth_range(depth) or depth_range(input_depth) or (0.0, 1.0)
+
+
 def preview_strip(image: np.ndarray | None, input_depth: np.ndarray | None, depth: np.ndarray,
                   normal: np.ndarray, confidence: np.ndarray, *, max_width: int | None = None,
-                  coloured: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                  coloured: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+                  rng: tuple[float, float] | None = None) -> np.ndarray:
     """``image | input depth | depth | normal | confidence`` -> ``(H, 5W, 3)`` uint8.
 
-    Both depths use the same range (robust range of ``depth``, else of ``input_depth``). A
+    Both depths use the same range (:func:`strip_range`, or ``rng`` where the caller has it). A
     missing image or input depth is a black panel. All inputs must share ``(H, W)``.
     ``max_width`` scales the strip down (area averaging) to at most that width;
-    ``coloured`` passes the already colourised depth, normal and confidence panels.
+    ``coloured`` passes the already colourised depth, normal and confidence panels (the depth
+    coloured with the same range).
     """
     h, w = np.shape(depth)[:2]
     black = np.zeros((h, w, 3), np.uint8)
-    rng = depth_range(depth) or depth_range(input_depth) or (0.0, 1.0)
+    rng = rng or strip_range(depth, input_depth)
     if coloured is None:
         coloured = (colorize_depth(depth, *rng), colorize_normal(normal), colorize_confidence(confidence))
     panels = [

@@ -44,8 +44,8 @@ from idnrefine.io import colmap_dense
 from idnrefine.io.atomic import write_bytes_atomic, write_text_atomic
 from idnrefine.io.colmap import _model_views, read_normal_map
 from idnrefine.io.maps import check_shape, clean, save_map
-from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, depth_range,
-                                  preview_strip, save_png, STRIP_MAX_WIDTH)
+from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, preview_strip, save_png,
+                                  strip_range, STRIP_MAX_WIDTH)
 from idnrefine.io.view import Scene
 
 MAP_FORMATS = ("png", "exr", "npy", "pfm")
@@ -321,7 +321,7 @@ class OutputWorkspace:
                 p = self.map_path(name, kind, fmt)
                 save_map(p, arr, kind=kind, depth_scale=self.depth_scale)
                 paths[f"{kind}_{fmt}"] = p
-        rng = depth_range(d) or depth_range(input_depth) or (0.0, 1.0)
+        rng = strip_range(d, input_depth)
         coloured = (colorize_depth(d, *rng), colorize_normal(n), colorize_confidence(c))
         for what, rgb in zip(("depth", "normal", "confidence"), coloured):
             paths[f"preview_{what}"] = save_png(self.preview_path(name, what), rgb)
@@ -329,7 +329,7 @@ class OutputWorkspace:
         colmap_dense.write_array(paths["normal"], n)
         colmap_dense.write_array(paths["confidence"], c)
         save_png(paths["preview"], preview_strip(image, input_depth, d, n, c, max_width=STRIP_MAX_WIDTH,
-                                                   coloured=coloured))
+                                                   coloured=coloured, rng=rng))
         return paths
 
     def _write_format_note(self) -> None:
