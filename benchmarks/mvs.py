@@ -40,8 +40,12 @@ from idnrefine.io.posed import read_posed  # noqa: E402
 from idnrefine.mvs import depth_range  # noqa: E402
 from idnrefine.mvs.planesweep import PlaneSweepConfig  # noqa: E402
 from idnrefine.mvs.predictor import PlaneSweepPredictor, load_predictor  # noqa: E402
-from idnrefine.mvs.run import (CONSISTENCY_VIEWS, MIN_CONFIDENCE, MVS_TAU, plan_views, predict_view,  # noqa: E402
-                               refine_prediction)
+from idnrefine.mvs.stage import plan_views, predict_view, prediction_view  # noqa: E402
+from idnrefine.options import MVS_CONSISTENCY, RUN_SOLVER, MvsOptions, RunOptions  # noqa: E402
+from idnrefine.refine import refine_view  # noqa: E402
+
+CONSISTENCY_VIEWS = min(RunOptions().num_source_views, MvsOptions().matching_views)
+MIN_CONFIDENCE, MVS_TAU = MVS_CONSISTENCY.min_confidence, MVS_CONSISTENCY.tau
 
 KEYS = ("abs_rel", "abs_diff", "sq_rel", "rmse", "rmse_log", "delta1", "delta2", "delta3", "completeness")
 
@@ -59,7 +63,9 @@ def tuning(n: int) -> list[int]:
 def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
              cache: Path | None = None, consistency_views: int = CONSISTENCY_VIEWS,
              cut: float = MIN_CONFIDENCE, tau: float = MVS_TAU) -> tuple[dict, dict, dict, float, float]:
-    plan = plan_views(scene, targets, num_source_views=num_sources, consistency_views=consistency_views)
+    plan = plan_views(scene, targets, matching_views=num_sources, consistency_views=consistency_views)
+    consistency = dataclasses.replace(MVS_CONSISTENCY, min_confidence=cut, tau=tau)
+    solver = dataclasses.replace(RUN_SOLVER, iterations=iterations)
     by = {v.name: v for v in scene.views}
     initial, t_pred = {}, []
     for name in plan.sources:
@@ -79,14 +85,14 @@ def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
     rows_a, rows_f, rows_b, t_ref = [], [], [], []
     for v in targets:
         t0 = time.time()
-        nbs = [dataclasses.replace(by[n], depth=initial[n]["depth"]) for n in plan.consistency[v.name]]
-        r = refine_prediction(v, initial[v.name], nbs, iterations=iterations, min_confidence=cut, tau=tau)
+        nbs = [prediction_view(by[n], initial[n]) for n in plan.consistency[v.name]]
+        r = refine_view(prediction_view(v, initial[v.name]), nbs, consistency=consistency, solver=solver)
         t_ref.append(time.time() - t0)
         rows_a.append(depth_metrics(initial[v.name]["depth"], v.gt_depth))
         # for reference: the initial depth where the predictor's own confidence is >= 0.5
         rows_f.append(depth_metrics(np.where(initial[v.name]["confidence"] >= 0.5, initial[v.name]["depth"], 0),
                                     v.gt_depth))
-        rows_b.append(depth_metrics(r["depth"], v.gt_depth))
+        rows_b.append(depth_metrics(r.depth, v.gt_depth))
     return aggregate(rows_a), aggregate(rows_f), aggregate(rows_b), float(np.mean(t_pred)), float(np.mean(t_ref))
 
 
@@ -94,8 +100,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "hololens-000"))
     ap.add_argument("--frames", type=int, default=15)
-    ap.add_argument("--sources", type=int, default=3)
-    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--sources", type=int, default=MvsOptions().matching_views)
+    ap.add_argument("--iterations", type=int, default=RUN_SOLVER.iterations)
     ap.add_argument("--weights", default=None, help="network checkpoint to compare (default: plane sweep only)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-planesweep", action="store_true", help="only the network of --weights")

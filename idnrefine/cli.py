@@ -6,13 +6,16 @@ passes it a progress callback; nothing below this module prints.
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import traceback
+from typing import Any, Callable
 
 import click
 
 from idnrefine import __version__
 from idnrefine.errors import IdnError
+from idnrefine.options import COLMAP_INPUTS, DEVICES, LAYOUTS, MAP_FORMATS, PREDICTORS, MvsOptions, RunOptions
 
 
 class _Group(click.Group):
@@ -71,11 +74,7 @@ def _progress_bar(unit: str = "view"):
 
 
 def _formats(value: str) -> tuple[str, ...]:
-    fmts = tuple(f.strip().lower() for f in value.split(",") if f.strip())
-    bad = [f for f in fmts if f not in ("png", "exr", "npy", "pfm")]
-    if bad:
-        raise IdnError(f"--formats: unknown format(s) {', '.join(bad)} (choose from png, exr, npy, pfm)")
-    return fmts
+    return tuple(f.strip().lower() for f in value.split(",") if f.strip())
 
 
 def _memory(value: str | None, workers: int) -> int | None:
@@ -91,52 +90,101 @@ def _memory(value: str | None, workers: int) -> int | None:
     mult = {"K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
     try:
         num = float(v[:-1]) * mult[v[-1]] if v[-1] in mult else float(v.rstrip("B"))
-    except ValueError:
+    except (ValueError, IndexError):
         num = -1
     if num < 64 * 2**20:
         raise IdnError(f"--max-memory: expected bytes of at least 64M (e.g. 4G) or auto, got {value!r}")
     return int(num)
 
 
+# ---------------------------------------------------------------- options shared by the commands
+# Every default below is read from the options objects (idnrefine.options): none is written here.
+
+_RUN = RunOptions()
+_MVS = MvsOptions()
+
+
+def _compose(*decorators: Callable) -> Callable:
+    def apply(f: Callable) -> Callable:
+        for d in reversed(decorators):
+            f = d(f)
+        return f
+
+    return apply
+
+
+device_option = click.option("--device", type=click.Choice(list(DEVICES)), default=_RUN.device, show_default=True,
+                             help="auto: CUDA when torch sees one, else CPU.")
+
+#: the options of the per-view runner, shared by ``colmap`` and ``mvs`` (same names, defaults, meanings)
+run_options = _compose(
+    click.option("-o", "--output", "out", required=True, type=click.Path(path_type=str), help="Output workspace."),
+    device_option,
+    click.option("--iterations", type=int, default=_RUN.solver.iterations, show_default=True,
+                 help="Solver iterations per pyramid level."),
+    click.option("--max-image-size", type=int, default=_RUN.max_image_size,
+                 help="Work at most this long side; results are written at the input's size."),
+    click.option("--images", "--targets", "images", multiple=True,
+                 help="Only these target views: name, stem or index (repeatable)."),
+    click.option("--every", type=int, default=_RUN.every, show_default=True,
+                 help="Every N-th view is a target (without --images)."),
+    click.option("--num-source-views", type=int, default=_RUN.num_source_views, show_default=True,
+                 help="Views each target's depth is checked against (geometric consistency)."),
+    click.option("--formats", default=",".join(_RUN.formats), show_default=True,
+                 help="Map copies in maps/ besides COLMAP .bin: any of " + ",".join(MAP_FORMATS) + "."),
+    click.option("--overwrite", is_flag=True, help="Redo views already done (default: resume)."),
+    click.option("--workers", type=int, default=_RUN.workers, show_default=True,
+                 help="Views computed in parallel (local processes)."),
+    click.option("--scheduler", default=_RUN.scheduler, metavar="tcp://HOST:PORT",
+                 help="Run the views on this Dask distributed scheduler (retried on worker failure)."),
+    click.option("--max-memory", default=None, metavar="BYTES|auto",
+                 help="Solver memory per worker, e.g. 4G; larger views are solved in tiles. "
+                      "auto: the available memory shared by the workers."),
+)
+
+
+def _run_options(device: str, iterations: int, max_image_size: int | None, images: tuple[str, ...], every: int,
+                 num_source_views: int, formats: str, overwrite: bool, workers: int, scheduler: str | None,
+                 max_memory: str | None) -> RunOptions:
+    if workers < 1:  # before --max-memory auto divides by it
+        raise IdnError(f"--workers must be at least 1, got {workers}")
+    return RunOptions(device=device, max_image_size=max_image_size, images=tuple(images) or None, every=every,
+                      num_source_views=num_source_views, formats=_formats(formats), overwrite=overwrite,
+                      workers=workers, scheduler=scheduler, max_memory=_memory(max_memory, workers),
+                      solver=dataclasses.replace(_RUN.solver, iterations=iterations)).check()
+
+
+def _run_summary(s: dict, out: str) -> None:
+    click.echo(f"{len(s['targets'])} views ({len(s['refined'])} refined, {len(s['already_done'])} already done)"
+               + (f" with {s['predictor']}" if s.get("predictor") else "") + f" -> {out}")
+    if s.get("coverage_before") is not None:
+        per_view = s.get("seconds_per_view")
+        predict = s.get("seconds_predict_per_view")
+        timing = (f", {predict:.1f} s/view prediction" if predict else "") + (
+            f", {per_view:.2f} s/view refinement" if per_view else "")
+        click.echo(f"coverage {100 * s['coverage_before']:.1f}% -> {100 * s['coverage_after']:.1f}%, "
+                   f"mean confidence {s['mean_confidence']:.3f}{timing} (input {s['input']['kind']}, "
+                   f"device {s['device']})")
+    click.echo(f"summary: {out}/summary.json, previews: {out}/previews/")
+
+
 @main.command("colmap")
 @click.argument("workspace", type=click.Path(path_type=str))
-@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=str), help="Output workspace.")
-@click.option("--input", "input_", type=click.Choice(["auto", "dense", "sparse"]), default="auto", show_default=True,
+@click.option("--input", "input_", type=click.Choice(list(COLMAP_INPUTS)), default="auto", show_default=True,
               help="COLMAP dense maps, the SfM points, or dense where every image has a map.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-@click.option("--iterations", type=int, default=10, show_default=True, help="Solver iterations per pyramid level.")
-@click.option("--max-image-size", type=int, default=None, help="Process at most this long side; write full size.")
-@click.option("--images", "images", multiple=True, help="Only these images (repeatable).")
-@click.option("--num-source-views", type=int, default=4, show_default=True)
-@click.option("--formats", default="png", show_default=True, help="Extra map formats: exr,npy,png,pfm.")
-@click.option("--overwrite", is_flag=True, help="Redo views already done (default: resume).")
-@click.option("--workers", type=int, default=1, show_default=True, help="Views refined in parallel (processes).")
-@click.option("--scheduler", default=None, metavar="tcp://HOST:PORT",
-              help="Run the views on this Dask distributed scheduler (retried on worker failure).")
-@click.option("--max-memory", default=None, metavar="BYTES|auto",
-              help="Solver memory per worker, e.g. 4G; larger views are solved in tiles. "
-                   "auto: the available memory shared by the workers.")
-def colmap_cmd(workspace, out, input_, device, iterations, max_image_size, images, num_source_views, formats, overwrite,
-               workers, scheduler, max_memory):
+@run_options
+def colmap_cmd(workspace: str, out: str, input_: str, **run: Any) -> None:
     """Refine the depth and normal maps of a COLMAP workspace."""
     _passive_omp()
     from idnrefine.pipeline import run_colmap
 
+    options = _run_options(**run)
     bar, progress = _progress_bar()
     try:
-        s = run_colmap(workspace, out, input=input_, device=device, iterations=iterations,
-                       max_image_size=max_image_size, images=list(images) or None,
-                       num_source_views=num_source_views, formats=_formats(formats), overwrite=overwrite,
-                       progress=progress, workers=workers, scheduler=scheduler,
-                       max_memory=_memory(max_memory, workers))
+        s = run_colmap(workspace, out, options, input=input_, progress=progress)
     finally:
         bar.close()
-    click.echo(f"{s['views']} views ({len(s['processed'])} refined, {len(s['skipped'])} already done) -> {out}")
-    if s.get("coverage_before") is not None:
-        click.echo(f"coverage {100 * s['coverage_before']:.1f}% -> {100 * s['coverage_after']:.1f}%, "
-                   f"mean confidence {s['mean_confidence']:.3f}, {s['seconds_per_view']:.2f} s/view "
-                   f"(input {s['input']}, device {s['device']})")
-    click.echo(f"summary: {out}/summary.json, previews: {out}/previews/")
+    _run_summary(s, out)
 
 
 @main.command("fuse")
@@ -147,7 +195,7 @@ def colmap_cmd(workspace, out, input_, device, iterations, max_image_size, image
 @click.option("--trunc-voxels", type=float, default=5.0, show_default=True, help="Truncation in voxels.")
 @click.option("--max-depth", type=float, default=None, help="Default: 1.05 x the 99th depth percentile.")
 @click.option("--min-confidence", type=float, default=0.0, show_default=True, help="Skip pixels below it.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@device_option
 def fuse_cmd(workspace, mesh, points, voxel_size, trunc_voxels, max_depth, min_confidence, device):
     """TSDF-fuse an output workspace into a mesh."""
     _passive_omp()
@@ -183,7 +231,7 @@ def eval_cmd(pred, gt, json_path, align):
 @main.command("demo")
 @click.option("-o", "--output", "out", default="idnrefine-demo", show_default=True, type=click.Path(path_type=str))
 @click.option("--seed", type=int, default=0, show_default=True)
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
+@device_option
 def demo_cmd(out, seed, device):
     """Build a small synthetic room with exact ground truth, refine, fuse and evaluate it."""
     _passive_omp()
@@ -207,46 +255,34 @@ def demo_cmd(out, seed, device):
 
 @main.command("mvs")
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=str))
-@click.option("-o", "--output", "out", required=True, type=click.Path(path_type=str), help="Output workspace.")
-@click.option("--num-source-views", type=int, default=3, show_default=True, help="Source views per target.")
-@click.option("--depth-range", nargs=2, type=float, default=None, metavar="MIN MAX",
+@click.option("--predictor", type=click.Choice(list(PREDICTORS)), default=_MVS.predictor, show_default=True,
+              help="auto: the shipped network if any, else the plane sweep.")
+@click.option("--weights", default=_MVS.weights, help="Network checkpoint (implies the network predictor).")
+@click.option("--matching-views", type=int, default=_MVS.matching_views, show_default=True,
+              help="Source images each target is matched against.")
+@click.option("--depth-range", nargs=2, type=float, default=_MVS.depth_range, metavar="MIN MAX",
               help="Depth range to sweep [default: per view from sparse points, else triangulated "
                    "from the poses, else 2-100x the baseline].")
-@click.option("--max-image-size", type=int, default=None, help="Work (and write) at most this long side.")
-@click.option("--device", type=click.Choice(["auto", "cpu", "cuda"]), default="auto", show_default=True)
-@click.option("--weights", default=None, help="Network checkpoint, or 'planesweep' [default: the shipped "
-                                              "network if any, else the plane sweep].")
-@click.option("--iterations", type=int, default=10, show_default=True, help="Solver iterations per pyramid level.")
-@click.option("--targets", "targets", multiple=True, help="Only these target views (name, stem or index; repeatable).")
-@click.option("--every", type=int, default=1, show_default=True, help="Every N-th view is a target.")
+@click.option("--layout", type=click.Choice(list(LAYOUTS)), default=_MVS.layout, show_default=True,
+              help="Input layout (auto-detected).")
 @click.option("--frames", "frames", multiple=True, help="Read only these frames of a posed folder (repeatable).")
-@click.option("--layout", type=click.Choice(["auto", "colmap", "idn", "deepvideomvs", "scannet", "tum"]), default="auto",
-              show_default=True, help="Input layout (auto-detected).")
-@click.option("--formats", default="png", show_default=True, help="Extra map formats: exr,npy,png,pfm.")
-@click.option("--overwrite", is_flag=True, help="Redo views already done (default: resume).")
-def mvs_cmd(input_path, out, num_source_views, depth_range, max_image_size, device, weights, iterations,
-            targets, every, frames, layout, formats, overwrite):
+@run_options
+def mvs_cmd(input_path: str, out: str, predictor: str, weights: str | None, matching_views: int,
+            depth_range: tuple[float, float] | None, layout: str, frames: tuple[str, ...], **run: Any) -> None:
     """Dense depth, normals and confidence from posed images (no COLMAP dense, no CUDA needed)."""
     _passive_omp()
-    from idnrefine.mvs.run import run_mvs
-    from idnrefine.pipeline import resolve_device
+    from idnrefine.pipeline import run_mvs
 
-    dev = resolve_device(device)
+    options = _run_options(**run)
+    mvs = MvsOptions(predictor=predictor, weights=weights, matching_views=matching_views,
+                     depth_range=tuple(depth_range) if depth_range else None, layout=layout,
+                     frames=tuple(frames) or None).check()
     bar, progress = _progress_bar()
     try:
-        s = run_mvs(input_path, out, weights=weights, num_source_views=num_source_views,
-                    depth_range=tuple(depth_range) if depth_range else None, max_image_size=max_image_size,
-                    device=str(dev), iterations=iterations, targets=list(targets) or None, every=every,
-                    frames=list(frames) or None, layout=layout, overwrite=overwrite, formats=_formats(formats),
-                    progress=progress)
+        s = run_mvs(input_path, out, options, mvs, progress=progress)
     finally:
         bar.close()
-    click.echo(f"{len(s['targets'])} views ({len(s['written'])} written, {s['skipped_done']} already done) "
-               f"with {s['predictor']} -> {out}")
-    if s["seconds_predict_per_view"] is not None:
-        click.echo(f"{s['seconds_predict_per_view']:.1f} s/view prediction, "
-                   f"{s['seconds_refine_per_view'] or 0:.1f} s/view solver (device {s['device']})")
-    click.echo(f"summary: {out}/summary.json, previews: {out}/previews/")
+    _run_summary(s, out)
 
 
 @main.command("train")

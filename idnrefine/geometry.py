@@ -14,12 +14,14 @@ All functions are pure torch, batched, differentiable, and run on any device and
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from typing import NamedTuple, Sequence, TypeVar
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
 Tensor = torch.Tensor
+KT = TypeVar("KT", Tensor, np.ndarray)
 
 #: slopes ``a, b`` of ``n ∝ (a, b, -1)`` are clipped to this range (spec: [-20, 20])
 SLOPE_LIMIT = 20.0
@@ -163,15 +165,17 @@ def sample(image: Tensor, uv: Tensor, mode: str = "bilinear") -> tuple[Tensor, T
     return out * inside[:, None].to(out.dtype), inside[:, None]
 
 
-def scale_intrinsics(K: Tensor, sx: float, sy: float | None = None) -> Tensor:
+def scale_intrinsics(K: KT, sx: float, sy: float | None = None) -> KT:
     """Intrinsics of the same camera after resizing the image by ``(sx, sy)``.
 
-    With pixel centres at integers, ``u' = (u + 0.5) * s - 0.5``. Works for ``(3,3)`` or ``(B,3,3)``.
+    With pixel centres at integers, ``u' = (u + 0.5) * s - 0.5``. Works for ``(3,3)`` or ``(B,3,3)``,
+    torch tensors or numpy arrays (the one place this formula is written).
     """
     sy = sx if sy is None else sy
-    S = torch.tensor([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]],
-                     dtype=K.dtype, device=K.device)
-    return S @ K
+    S = [[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]]
+    if isinstance(K, np.ndarray):
+        return np.asarray(S, dtype=np.float64) @ K  # type: ignore[return-value]
+    return torch.tensor(S, dtype=K.dtype, device=K.device) @ K
 
 
 def focal(K: Tensor) -> Tensor:
@@ -388,3 +392,38 @@ def face_camera(normal: Tensor, K: Tensor) -> Tensor:
     opposite vector: the same plane, but not facing. This restores the convention.
     """
     return orient_to_camera(normal, rays(K, *normal.shape[-2:]))
+
+
+# ------------------------------------------------------------------ numpy: sparse points and poses
+
+def world_to_camera(points: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """World points into a camera: ``(N, 3), (4, 4) -> (N, 3)`` float64 (numpy)."""
+    T = np.asarray(cam_from_world, np.float64)
+    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+
+
+def camera_to_world(points: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
+    """Camera points into the world: ``(N, 3), (4, 4) -> (N, 3)`` float64 (numpy; ``R^T (P - t)``)."""
+    T = np.asarray(cam_from_world, np.float64)
+    return (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
+
+
+def project_world(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
+                  eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+    """World points to pixels: ``(N, 3) -> uv (N, 2), z (N,)`` float64 (numpy).
+
+    ``uv`` has pixel centres at integers and is NaN for points with ``z <= eps`` (behind the camera).
+    """
+    Xc = world_to_camera(points, cam_from_world)
+    z = Xc[:, 2]
+    q = Xc @ np.asarray(K, np.float64).T
+    front = z > eps
+    uv = np.full((len(z), 2), np.nan)
+    uv[front] = q[front, :2] / q[front, 2:3]
+    return uv, z
+
+
+def unproject_pixels(u: np.ndarray, v: np.ndarray, z: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels ``(u, v)`` at camera depth ``z`` to camera points: ``(N,), (N,), (N,) -> (N, 3)`` (numpy)."""
+    pix = np.stack([u, v, np.ones_like(u)], 1).astype(np.float64)
+    return pix @ np.linalg.inv(np.asarray(K, np.float64)).T * np.asarray(z, np.float64)[:, None]

@@ -1,8 +1,9 @@
 """Many views at once: local worker processes, or a Dask distributed cluster.
 
-Both runners execute :func:`idnrefine.pipeline.process_view` on picklable
-:class:`~idnrefine.pipeline.ViewJob` records; each worker reads its own view and sources from the
-workspace and writes its outputs atomically (the preview strip last), so
+Both runners call a per-job function ``fn(job, threads) -> stats`` on picklable job records (the
+pipeline passes :func:`idnrefine.pipeline.run_job` with its ``ViewJob`` / ``PredictJob`` records;
+this module knows neither). Each worker reads its own view and sources and writes its outputs
+atomically (the preview strip last), so
 
 * results are those of the serial run (same function, same inputs, deterministic solver);
 * a killed run resumes: finished views are skipped by ``OutputWorkspace.is_done``;
@@ -18,6 +19,7 @@ import os
 from typing import Any, Callable, Sequence
 
 OnDone = Callable[[str, dict], None]
+JobFn = Callable[[Any, int], dict]
 
 _THREADS: int | None = None
 
@@ -40,7 +42,8 @@ def init_worker(threads: int) -> None:
     _THREADS = threads
 
 
-def _apply_threads(threads: int) -> None:
+def apply_threads(threads: int) -> None:
+    """Use ``threads`` threads in this process for torch and the numba kernels (a worker's first step)."""
     import torch
 
     global _THREADS
@@ -52,23 +55,15 @@ def _apply_threads(threads: int) -> None:
     _THREADS = threads
 
 
-def run_job(job: Any, threads: int | None = None) -> dict:
-    """Run one view job in this process with ``threads`` threads (default: as initialised, else 1)."""
-    from idnrefine.pipeline import process_view
-
-    _apply_threads(threads or _THREADS or 1)
-    return process_view(job)
-
-
-def run_local(jobs: Sequence[Any], workers: int, *, on_done: OnDone | None = None, threads: int | None = None,
-              fn: Callable[[Any, int | None], dict] | None = None) -> dict[str, dict]:
+def run_local(jobs: Sequence[Any], workers: int, fn: JobFn, *, on_done: OnDone | None = None,
+              threads: int | None = None) -> dict[str, dict]:
     """Views in ``workers`` processes on this machine (``forkserver`` where available, else spawn).
 
     Args:
-        jobs: :class:`~idnrefine.pipeline.ViewJob` records.
+        jobs: picklable records with a ``name``.
         workers: processes; each uses ``threads`` threads (default :func:`worker_threads`).
+        fn: the per-job function ``fn(job, threads) -> stats`` (picklable: a module-level function).
         on_done: called ``on_done(name, stats)`` in this process as views finish.
-        fn: the per-job function (default :func:`run_job`), ``fn(job, threads) -> stats``.
     Returns:
         ``{name: stats}``.
     Raises:
@@ -80,7 +75,6 @@ def run_local(jobs: Sequence[Any], workers: int, *, on_done: OnDone | None = Non
     from idnrefine.errors import IdnError
 
     threads = threads or worker_threads(workers)
-    fn = fn or run_job
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     out: dict[str, dict] = {}
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method), initializer=init_worker,
@@ -102,18 +96,18 @@ def run_local(jobs: Sequence[Any], workers: int, *, on_done: OnDone | None = Non
     return out
 
 
-def run_dask(jobs: Sequence[Any], scheduler: Any, *, on_done: OnDone | None = None, retries: int = 2,
-             threads: int = 1, fn: Callable[[Any, int | None], dict] | None = None) -> dict[str, dict]:
+def run_dask(jobs: Sequence[Any], scheduler: Any, fn: JobFn, *, on_done: OnDone | None = None, retries: int = 2,
+             threads: int = 1) -> dict[str, dict]:
     """Views on a Dask distributed cluster.
 
     Args:
-        jobs: :class:`~idnrefine.pipeline.ViewJob` records (small: workers read their inputs, so
-            the workspace must be visible to them at the same path).
+        jobs: picklable records with a ``name`` (small: workers read their inputs, so the
+            workspace must be visible to them at the same path).
         scheduler: ``tcp://HOST:PORT``, or a ``distributed.Client`` / cluster to use.
+        fn: the per-job function ``fn(job, threads) -> stats``.
         on_done: ``on_done(name, stats)`` as views finish.
         retries: times a failed view is re-run before the run fails.
         threads: torch / numba threads per task (match the workers' ``--nthreads``).
-        fn: the per-job function (default :func:`run_job`).
     Returns:
         ``{name: stats}``.
     """
@@ -125,7 +119,6 @@ def run_dask(jobs: Sequence[Any], scheduler: Any, *, on_done: OnDone | None = No
         raise IdnError("--scheduler needs dask distributed: pip install 'idnrefine[distributed]'") from exc
     from idnrefine.errors import IdnError
 
-    fn = fn or run_job
     own = not isinstance(scheduler, Client)
     client = Client(scheduler) if own else scheduler
     out: dict[str, dict] = {}

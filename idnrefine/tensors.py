@@ -29,3 +29,24 @@ def matrix_tensor(a: Any, device: torch.device | str = "cpu", dtype: torch.dtype
     if t.ndim != 2:
         raise ValueError(f"a matrix is (R, C), got shape {tuple(t.shape)}")
     return t[None]
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """``auto`` -> CUDA when torch sees a GPU, else CPU; ``cuda`` without a GPU is a user error.
+
+    The one device rule of the library (the runner, mvs, training); fusion maps the result to
+    open3d's spelling.
+    """
+    from idnrefine.errors import IdnError
+
+    if isinstance(device, torch.device):
+        return device
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise IdnError("--device cuda: torch sees no CUDA device; use --device cpu or auto")
+        return torch.device(device)
+    if device == "cpu":
+        return torch.device("cpu")
+    raise IdnError(f"--device must be one of auto, cpu, cuda, got {device!r}")

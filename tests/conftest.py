@@ -99,7 +99,7 @@ def synthetic_plane_scene():
     """
     import numpy as np
 
-    from idnrefine.io.view import Scene, View
+    from idnrefine.records import Scene, View
 
     def look_at(center, target, up=(0.0, -1.0, 0.0)):
         z = np.asarray(target, float) - center

@@ -55,7 +55,7 @@ def test_colmap_resumes_and_overwrites(demo_run, tmp_path):
     r = CliRunner().invoke(main, ["colmap", str(ws), "-o", str(out), "--device", "cpu"])
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
-    assert s["processed"] == [] and len(s["skipped"]) == 5 and "5 already done" in r.output
+    assert s["refined"] == [] and len(s["already_done"]) == 5 and "5 already done" in r.output
     assert len(s["per_view"]) == 5 and s["coverage_after"] == 1.0  # earlier stats are kept
     assert (out / "stereo" / "depth_maps" / "view_000.png.geometric.bin").stat().st_mtime_ns == first
 
@@ -63,7 +63,7 @@ def test_colmap_resumes_and_overwrites(demo_run, tmp_path):
                                   "--images", "view_000.png", "--formats", "png,npy"])
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
-    assert s["processed"] == ["view_000.png"] and s["views"] == 1
+    assert s["refined"] == ["view_000.png"] and s["views"] == 1
     assert (out / "stereo" / "depth_maps" / "view_000.png.geometric.bin").stat().st_mtime_ns != first
     assert list((out / "maps").glob("view_000.png*.npy"))
 

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from idnrefine.confidence.hybrid import view_confidence
-from idnrefine.pipeline import refine_view
+from idnrefine.refine import refine_view
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

@@ -6,7 +6,7 @@ import numpy as np
 
 from idnrefine.confidence.views import select_source_views
 from idnrefine.demo.scene import look_at
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 
 def _view(name, centre, target=(0.0, 0.0, 5.0), point_ids=None, depth=None):

@@ -12,7 +12,7 @@ import pytest
 from idnrefine.errors import IdnError
 from idnrefine.io.colmap import find_model, read_colmap, sparse_confidence, sparse_depth, undistort_workspace
 from idnrefine.io.colmap_dense import write_array
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 from idnrefine.io.workspace import OutputWorkspace
 from helpers import tree_hash
 

@@ -153,3 +153,23 @@ def test_colmap_stereo_fusion_runs(tmp_path, synthetic_plane_scene):
     assert rec.num_points3D() > 500
     z = np.array([p.xyz[2] for p in rec.points3D.values()])
     np.testing.assert_allclose(z, 4.0, atol=1e-3)  # every fused point lies on the plane
+
+
+def test_png_range_limits_only_the_png_copy(tmp_path, synthetic_plane_scene):
+    """A depth beyond the 16-bit PNG range is missing in the PNG copy only: .bin and .exr keep it,
+    and its confidence is untouched."""
+    from idnrefine.io import colmap_dense
+
+    scene = synthetic_plane_scene(n_views=1)
+    v = scene.views[0]
+    depth = v.depth.copy()
+    far = np.float32(655.35)  # ten times what a 1000-scaled PNG holds
+    depth[0, :5] = far
+    ws = OutputWorkspace(tmp_path / "o", depth_scale=1000.0)
+    ws.init_from_scene(scene)
+    paths = ws.write_view(v.name, depth, v.normal, v.confidence, formats=("png", "exr"))
+    np.testing.assert_array_equal(colmap_dense.read_array(paths["depth"])[0, :5], far)
+    np.testing.assert_allclose(load_map(paths["depth_exr"], kind="depth")[0, :5], far)
+    np.testing.assert_array_equal(colmap_dense.read_array(paths["confidence"]), v.confidence)
+    png = load_map(paths["depth_png"], kind="depth", depth_scale=1000.0)
+    assert (png[0, :5] == 0).all() and np.allclose(png[1:], depth[1:], atol=1e-3)

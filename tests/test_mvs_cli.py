@@ -36,12 +36,12 @@ def _run(args: list[str]):
 @pytest.mark.slow
 def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     out = tmp_path / "out"
-    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--num-source-views", "2", "--device", "cpu",
+    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "2", "--device", "cpu",
               "--iterations", "3"])
-    assert "4 views (4 written" in r.output
+    assert "4 views (4 refined" in r.output
     s = json.loads((out / "summary.json").read_text())
-    assert s["predictor"] == "planesweep" and len(s["views"]) == 4
-    assert all(v["rule"] == "triangulated" and len(v["sources"]) == 2 for v in s["views"].values())
+    assert s["predictor"] == "planesweep" and s["views"] == 4 and s["command"] == "mvs"
+    assert all(v["rule"] == "triangulated" and len(v["matching_views"]) == 2 for v in s["per_view"].values())
     ws = read_output_workspace(out)
     assert [v.name for v in ws.views] == sorted(s["targets"])
     assert all((v.depth > 0).mean() > 0.99 for v in ws.views)  # the solver completes the maps
@@ -55,8 +55,8 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     _run(["fuse", str(out), "-o", str(tmp_path / "mesh.ply"), "--device", "cpu"])
     assert (tmp_path / "mesh.ply").stat().st_size > 1000
     # resume: nothing is redone
-    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--num-source-views", "2", "--device", "cpu"])
-    assert "(0 written, 4 already done)" in r.output
+    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "2", "--device", "cpu"])
+    assert "(0 refined, 4 already done)" in r.output
 
 
 @pytest.mark.slow
@@ -70,10 +70,10 @@ def test_mvs_hololens_frames(hololens, tmp_path):
         args += ["--frames", f]
     _run(args)
     s = json.loads((out / "summary.json").read_text())
-    assert sorted(s["written"]) == ["00104.png", "00106.png"]
+    assert sorted(s["refined"]) == ["00104.png", "00106.png"]
     ws = read_output_workspace(out)
     gt = cv2.imread(str(hololens / "depth" / "00104.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) / 1000
-    gt = cv2.resize(gt, (270, 180), interpolation=cv2.INTER_NEAREST)
+    # worked at 270x180, written at the input's 540x360
     d = ws.view("00104.png").depth
     m = (gt > 0) & (d > 0)
     ratio = np.maximum(d[m] / gt[m], gt[m] / d[m])
@@ -108,7 +108,7 @@ def small_dvmvs(tmp_path) -> Path:
 def test_bad_inputs_give_one_line(small_dvmvs, tmp_path):
     out = str(tmp_path / "o")
     _fails(["mvs", str(tmp_path / "nothing"), "-o", out], "not found")
-    _fails(["mvs", str(small_dvmvs), "-o", out, "--depth-range", "5", "1"], "depth range")
+    _fails(["mvs", str(small_dvmvs), "-o", out, "--depth-range", "5", "1"], "--depth-range")
     _fails(["mvs", str(small_dvmvs), "-o", out, "--targets", "00009"], "00009")
     _fails(["mvs", str(small_dvmvs), "-o", out, "--weights", str(tmp_path / "missing.pt")], "missing.pt")
 
@@ -135,11 +135,11 @@ def test_mvs_on_a_colmap_sparse_model(demo_workspace, tmp_path):
     """A COLMAP workspace: sparse points give the depth range, shared points pick the sources."""
     ws, gt, _ = demo_workspace
     out = tmp_path / "out"
-    _run(["mvs", str(ws), "-o", str(out), "--device", "cpu", "--iterations", "3", "--num-source-views", "2",
+    _run(["mvs", str(ws), "-o", str(out), "--device", "cpu", "--iterations", "3", "--matching-views", "2",
           "--targets", "view_001.png", "--targets", "view_003.png"])
     s = json.loads((out / "summary.json").read_text())
-    assert sorted(s["written"]) == ["view_001.png", "view_003.png"]
-    assert all(v["rule"] == "sparse-points" for v in s["views"].values())
+    assert sorted(s["refined"]) == ["view_001.png", "view_003.png"]
+    assert all(v["rule"] == "sparse-points" for v in s["per_view"].values())
     _run(["eval", str(out), str(gt)])
     ev = json.loads((out / "eval.json").read_text())
     assert ev["matched"] == 2 and ev["mean"]["abs_rel"] < 0.1, ev["mean"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -10,7 +11,8 @@ import torch
 
 from idnrefine.errors import IdnError
 from idnrefine.mvs.network import IDNMVSNet, NetworkConfig, NetworkPredictor, load_checkpoint, save_checkpoint
-from idnrefine.mvs.train import DEFAULTS, collate, load_config, synthetic_samples, train, training_loss
+from idnrefine.options import LossWeights
+from idnrefine.mvs.train import collate, load_config, synthetic_samples, train, training_loss
 
 TINY = NetworkConfig(features=8, groups=2, channels3d=4, planes=16, normal_channels=8)
 
@@ -44,7 +46,7 @@ def test_training_steps_reduce_the_loss(batch):
     opt = torch.optim.Adam(net.parameters(), lr=3e-3)
     losses = []
     for _ in range(12):
-        loss, _ = training_loss(net, batch, DEFAULTS["weights"])
+        loss, _ = training_loss(net, batch, LossWeights())
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -55,7 +57,7 @@ def test_training_steps_reduce_the_loss(batch):
 def test_stage2_loss_backpropagates_through_the_solver(batch):
     torch.manual_seed(0)
     net = IDNMVSNet(TINY)
-    loss, parts = training_loss(net, batch, DEFAULTS["weights"], stage=2, solver_iterations=2)
+    loss, parts = training_loss(net, batch, LossWeights(), stage=2, solver_iterations=2)
     loss.backward()
     assert {"depth_solved", "normal_solved"} <= set(parts)
     assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in net.parameters() if p.requires_grad)
@@ -100,4 +102,20 @@ def test_config_errors(tmp_path):
         load_config(tmp_path / "c.json")
     (tmp_path / "c.yaml").write_text("stage1_steps: 3\ndata: {size: [32, 32]}\n")
     cfg = load_config(tmp_path / "c.yaml")
-    assert cfg["stage1_steps"] == 3 and cfg["data"]["size"] == [32, 32] and cfg["data"]["synthetic"] is True
+    assert cfg.stage1_steps == 3 and cfg.data.size == (32, 32) and cfg.data.synthetic is True
+
+
+class _Payload:
+    """Any class a pickle can rebuild: a checkpoint carrying one could run code when unpickled."""
+
+    def __reduce__(self):
+        return (print, ("this must never run",))
+
+
+def test_checkpoint_with_a_pickled_object_is_refused(tmp_path, capsys):
+    state = {"format": "idnrefine-mvs", "version": 1, "network": dataclasses.asdict(TINY),
+             "model": IDNMVSNet(TINY).state_dict(), "extra": _Payload()}
+    torch.save(state, tmp_path / "evil.pt")
+    with pytest.raises(IdnError, match="evil.pt.*refused"):
+        load_checkpoint(tmp_path / "evil.pt")
+    assert "this must never run" not in capsys.readouterr().out

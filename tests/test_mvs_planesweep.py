@@ -11,7 +11,7 @@ from idnrefine.mvs.depth_range import auto_depth_range, range_candidates, triang
 from idnrefine.mvs.planesweep import (best_k_mean, guided_filter, inverse_depth_planes, plane_sweep,
                                       winner_take_all, zncc_cost, box_filter)
 from idnrefine.mvs.predictor import PlaneSweepPredictor
-from idnrefine.mvs.run import predict_view, view_tensors
+from idnrefine.mvs.stage import predict_view, view_tensors
 from idnrefine.mvs.views import pair_scores, select_sources
 
 

@@ -10,7 +10,19 @@ import torch
 
 from idnrefine.demo.scene import make_demo_scene
 from idnrefine.mvs.planesweep import PlaneSweepConfig, plane_sweep, semi_global
-from idnrefine.mvs.run import MIN_CONFIDENCE, refine_prediction, view_tensors
+from idnrefine.mvs.stage import prediction_view, view_tensors
+from idnrefine.options import MVS_CONSISTENCY, RUN_SOLVER
+from idnrefine.refine import refine_view
+
+MIN_CONFIDENCE = MVS_CONSISTENCY.min_confidence
+
+
+def _hybrid(target, initial, neighbours, **consistency) -> np.ndarray:
+    """The hybrid depth confidence the MVS refinement feeds the solver (2 solver iterations)."""
+    r = refine_view(prediction_view(target, initial), neighbours,
+                    consistency=dataclasses.replace(MVS_CONSISTENCY, **consistency),
+                    solver=dataclasses.replace(RUN_SOLVER, iterations=2))
+    return r.input_confidence
 
 
 def _curve(d: int, best: int, depth: float = 0.5) -> torch.Tensor:
@@ -86,14 +98,14 @@ def test_mvs_confidence_rejects_points_no_neighbour_sees(room):
     nd = nb.gt_depth.astype(np.float32).copy()
     nd[:, nd.shape[1] // 2:] = 0  # the neighbour measured only its left half
     neighbour = dataclasses.replace(nb, depth=nd)
-    strict = refine_prediction(t, initial, [neighbour], iterations=2)
-    neutral = refine_prediction(t, initial, [neighbour], iterations=2, unobserved=1.0)
-    assert (neutral["conf_depth"] >= MIN_CONFIDENCE).mean() > 0.95
-    unjudged = strict["conf_depth"] == 0
+    strict = _hybrid(t, initial, [neighbour])
+    neutral = _hybrid(t, initial, [neighbour], unobserved=1.0)
+    assert (neutral >= MIN_CONFIDENCE).mean() > 0.95
+    unjudged = strict == 0
     assert 0.2 < unjudged.mean() < 0.8, "the test needs both judged and unjudged pixels"
     # everything strict rejects, neutral trusted; what strict keeps is the same as neutral's
-    assert (neutral["conf_depth"][unjudged] >= MIN_CONFIDENCE).mean() > 0.95
-    assert np.allclose(strict["conf_depth"][~unjudged], neutral["conf_depth"][~unjudged])
+    assert (neutral[unjudged] >= MIN_CONFIDENCE).mean() > 0.95
+    assert np.allclose(strict[~unjudged], neutral[~unjudged])
 
 
 def test_a_pixel_passes_if_one_consistency_view_agrees(room):
@@ -105,20 +117,23 @@ def test_a_pixel_passes_if_one_consistency_view_agrees(room):
                "confidence": np.ones_like(d)}
     wrong = dataclasses.replace(a, depth=(a.gt_depth * 1.3).astype(np.float32))
     right = dataclasses.replace(b, depth=b.gt_depth.astype(np.float32))
-    only_wrong = refine_prediction(t, initial, [wrong], iterations=2)["conf_depth"]
-    both = refine_prediction(t, initial, [wrong, right], iterations=2)["conf_depth"]
-    seen = refine_prediction(t, initial, [right], iterations=2)["conf_depth"] > 0
+    only_wrong = _hybrid(t, initial, [wrong])
+    both = _hybrid(t, initial, [wrong, right])
+    seen = _hybrid(t, initial, [right]) > 0
     assert seen.mean() > 0.5
     assert (only_wrong[seen] > 0).mean() < 0.05
     assert (both[seen] > 0).mean() > 0.95
 
 
 def test_plan_checks_each_target_against_three_of_its_sources():
-    from idnrefine.mvs.run import CONSISTENCY_VIEWS, plan_views
+    """With the defaults (3 matching views, 4 consistency views), a target is checked against all
+    three of its matching views, each of which gets a prediction."""
+    from idnrefine.mvs.stage import plan_views
+    from idnrefine.options import MvsOptions, RunOptions
 
     scene = make_demo_scene(4, num_views=5, width=96, height=72, num_points=10).scene
-    plan = plan_views(scene, scene.views[1:3], num_source_views=4)
-    assert CONSISTENCY_VIEWS == 3
+    plan = plan_views(scene, scene.views[1:3], matching_views=4, consistency_views=3)
+    assert min(MvsOptions().matching_views, RunOptions().num_source_views) == 3
     for v in scene.views[1:3]:
         assert plan.consistency[v.name] == plan.sources[v.name][:3]
         assert all(n in plan.sources for n in plan.consistency[v.name])  # each gets a prediction

@@ -8,12 +8,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import dataclasses
+
 from idnrefine.io import colmap_dense
+from idnrefine.options import RUN_SOLVER, RunOptions
 from idnrefine.parallel import worker_threads
 from idnrefine.pipeline import run_colmap
 
 VIEWS = ["view_001.png", "view_003.png"]
-OPTS = dict(iterations=3, max_image_size=160, images=VIEWS, num_source_views=2)
+
+
+def _opts(iterations: int = 3, **kw) -> RunOptions:
+    base = dict(device="cpu", max_image_size=160, images=tuple(VIEWS), num_source_views=2)
+    return RunOptions(**{**base, **kw}, solver=dataclasses.replace(RUN_SOLVER, iterations=iterations))
 
 
 def _depths(out: Path) -> dict[str, np.ndarray]:
@@ -24,8 +31,8 @@ def _depths(out: Path) -> dict[str, np.ndarray]:
 def serial(demo_workspace, tmp_path_factory):
     ws, _, _ = demo_workspace
     out = tmp_path_factory.mktemp("serial")
-    s = run_colmap(ws, out, device="cpu", **OPTS)
-    assert s["processed"] == VIEWS
+    s = run_colmap(ws, out, _opts())
+    assert s["refined"] == VIEWS
     return ws, _depths(out)
 
 
@@ -42,8 +49,8 @@ def test_worker_threads_share_the_cores():
 
 def test_local_workers_equal_serial(serial, tmp_path):
     ws, ref = serial
-    s = run_colmap(ws, tmp_path / "out", device="cpu", workers=2, **OPTS)
-    assert s["processed"] == VIEWS
+    s = run_colmap(ws, tmp_path / "out", _opts(workers=2))
+    assert s["refined"] == VIEWS
     _same(_depths(tmp_path / "out"), ref)
 
 
@@ -51,16 +58,17 @@ def test_resume_after_a_killed_run_redoes_only_the_unfinished_view(serial, tmp_p
     """A run killed mid-view leaves no preview strip for it (written last, atomically)."""
     ws, ref = serial
     out = tmp_path / "out"
-    run_colmap(ws, out, device="cpu", **OPTS)
+    run_colmap(ws, out, _opts())
     (out / "previews" / f"{VIEWS[1]}.png").unlink()
-    s = run_colmap(ws, out, device="cpu", workers=2, **OPTS)
-    assert s["skipped"] == [VIEWS[0]] and s["processed"] == [VIEWS[1]]
+    s = run_colmap(ws, out, _opts(workers=2))
+    assert s["already_done"] == [VIEWS[0]] and s["refined"] == [VIEWS[1]]
+    assert sorted(s["per_view"]) == VIEWS  # the summary still describes both views
     _same(_depths(out), ref)
 
 
 def _flaky(job, threads):
     """Fails the first attempt of every view (a marker file beside the output), then works."""
-    from idnrefine.parallel import run_job
+    from idnrefine.pipeline import run_job
 
     marker = Path(job.out) / f".attempted-{job.name}"
     if not marker.exists():
@@ -86,31 +94,32 @@ def test_dask_equals_serial_and_retries_failed_views(serial, cluster, tmp_path):
 
     from idnrefine import parallel
     from idnrefine.io.colmap import read_colmap
-    from idnrefine.pipeline import ViewJob, process_view
+    from idnrefine.options import COLMAP_CONSISTENCY
+    from idnrefine.pipeline import RunInput, ViewJob, process_view
 
     ws, ref = serial
     # the CLI path: an address string
-    s = run_colmap(ws, tmp_path / "a", device="cpu", scheduler=cluster.scheduler_address, **OPTS)
-    assert s["processed"] == VIEWS
+    s = run_colmap(ws, tmp_path / "a", _opts(scheduler=cluster.scheduler_address))
+    assert s["refined"] == VIEWS
     _same(_depths(tmp_path / "a"), ref)
     # a failing first attempt per view is retried
-    first = run_colmap(ws, tmp_path / "b", device="cpu", images=[VIEWS[0]], iterations=1, max_image_size=32)
+    first = run_colmap(ws, tmp_path / "b", _opts(iterations=1, max_image_size=32, images=(VIEWS[0],)))
+    src = RunInput("colmap", str(ws), input=first["input"]["kind"])
     jobs = []
     for name in VIEWS:
         sources = tuple(n for n in ("view_000.png", "view_002.png", "view_004.png"))[:2]
-        jobs.append(ViewJob(str(ws), str(tmp_path / "b"), name, sources, first["input"], first["png_depth_scale"],
-                            dict(device="cpu", iterations=3, max_image_size=160, overwrite=True)))
+        jobs.append(ViewJob(src, str(tmp_path / "b"), name, sources, first["png_depth_scale"], _opts(overwrite=True),
+                            COLMAP_CONSISTENCY))
     with Client(cluster) as client:
-        got = parallel.run_dask(jobs, client, retries=1, fn=_flaky)
+        got = parallel.run_dask(jobs, client, _flaky, retries=1)
         assert sorted(got) == VIEWS
         for name in VIEWS:
             assert (tmp_path / "b" / f".attempted-{name}").exists()
         # without retries the failure surfaces, naming the view
         with pytest.raises(Exception, match="failed on the cluster"):
-            parallel.run_dask([ViewJob(str(ws), str(tmp_path / "c"), VIEWS[0], jobs[0].sources, first["input"],
-                                       1000.0, dict(device="cpu"))], client, retries=0, fn=_flaky)
+            parallel.run_dask([dataclasses.replace(jobs[0], out=str(tmp_path / "c"))], client, _flaky, retries=0)
     # the per-view function is the same in-process
-    scene = read_colmap(ws, input=first["input"], images=[VIEWS[0], *jobs[0].sources])
+    scene = read_colmap(ws, input=first["input"]["kind"], images=[VIEWS[0], *jobs[0].sources])
     assert process_view(jobs[0], scene)["processed_size"] == got[VIEWS[0]]["processed_size"]
 
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from idnrefine.io.view import View
-from idnrefine.pipeline import RefineResult, downscale_view, upscale_result
+from idnrefine.records import View
+from idnrefine.records import RefineResult
+from idnrefine.resample import downscale_view, upscale_result
 
 
 def _plane_view(h=120, w=160):

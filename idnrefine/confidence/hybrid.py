@@ -23,7 +23,7 @@ import torch
 
 from idnrefine import geometry
 from idnrefine.confidence.geometric import DEFAULT_TAU, geometric_confidence
-from idnrefine.io.view import View
+from idnrefine.records import View
 from idnrefine.tensors import map_tensor, matrix_tensor
 
 Tensor = torch.Tensor

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 
 def _centres(views: list[View]) -> np.ndarray:

@@ -2,23 +2,27 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from pathlib import Path
 from typing import Callable
 
 from idnrefine.io.atomic import write_text_atomic
+from idnrefine.options import RunOptions
 
 Progress = Callable[[str, int, int], None]
 
 
-def run_demo(root: str | Path = "idnrefine-demo", *, seed: int = 0, device: str = "auto", iterations: int = 10,
-             progress: Progress | None = None) -> dict:
+def run_demo(root: str | Path = "idnrefine-demo", *, seed: int = 0, options: RunOptions | None = None,
+             device: str | None = None, progress: Progress | None = None) -> dict:
     """Build the scene under ``root``, run ``colmap`` and ``fuse`` on it and evaluate.
 
     Layout: ``root/colmap`` (input COLMAP workspace), ``root/ground-truth`` (idn layout),
     ``root/refined`` (output workspace, previews in ``previews/``), ``root/mesh.ply`` (+ ``.json``),
     ``root/demo.json`` (this summary).
+
+    ``options`` are the refinement's (``idnrefine colmap``'s); ``device`` overrides theirs.
 
     Returns:
         summary with the paths, the refinement summary, the fusion summary and the evaluation
@@ -40,10 +44,10 @@ def run_demo(root: str | Path = "idnrefine-demo", *, seed: int = 0, device: str 
     ws, gt_dir, demo = write_demo(root, seed=seed)
     say("scene", 1, 1)
     refined = root / "refined"
-    run = run_colmap(ws, refined, input="dense", device=device, iterations=iterations, overwrite=True,
-                     formats=("png",), progress=progress)
+    opts = dataclasses.replace(options or RunOptions(), overwrite=True, **({} if device is None else {"device": device}))
+    run = run_colmap(ws, refined, opts, input="dense", progress=progress)
     mesh = root / "mesh.ply"
-    fusion = fuse_workspace(refined, mesh, device="auto", progress=progress)
+    fusion = fuse_workspace(refined, mesh, device=opts.device, progress=progress)
     say("eval", 0, 1)
     gt = read_posed(gt_dir)
     for v in gt.views:  # the idn layout keeps no normals; the demo knows them exactly

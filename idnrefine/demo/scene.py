@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 
 @dataclass

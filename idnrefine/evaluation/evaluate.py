@@ -13,7 +13,7 @@ import numpy as np
 from idnrefine.errors import IdnError
 from idnrefine.evaluation.metrics import aggregate, evaluate_view
 from idnrefine.io.atomic import write_text_atomic
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 #: columns of the printed table: (key, header, format)
 TABLE = (("abs_rel", "AbsRel", "{:.4f}"), ("abs_diff", "AbsDiff", "{:.4f}"), ("sq_rel", "SqRel", "{:.4f}"),

@@ -27,7 +27,7 @@ import numpy as np
 
 from idnrefine.errors import IdnError
 from idnrefine.io.atomic import atomic_path, write_text_atomic
-from idnrefine.io.view import Scene
+from idnrefine.records import Scene
 
 Progress = Callable[[str, int, int], None]
 

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import importlib
 
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 _LAZY = {
     "read_array": "colmap_dense", "write_array": "colmap_dense",

@@ -1,4 +1,4 @@
-"""COLMAP sparse models and dense workspaces -> :class:`~idnrefine.io.view.Scene`.
+"""COLMAP sparse models and dense workspaces -> :class:`~idnrefine.records.Scene`.
 
 Where things are looked for (``WORKSPACE`` is the folder given):
 
@@ -41,11 +41,14 @@ from typing import Sequence
 
 import cv2
 import numpy as np
+import torch
 
 from idnrefine.errors import IdnError
+from idnrefine.geometry import face_camera, project_world
+from idnrefine.tensors import map_tensor, matrix_tensor
 from idnrefine.io import colmap_dense
 from idnrefine.io.maps import check_shape, clean
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 #: camera models that are pinhole by construction
 PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
@@ -132,22 +135,10 @@ def read_image(path: str | Path) -> np.ndarray:
 
 def pose_matrix(image) -> np.ndarray:
     """``(4, 4)`` world-to-camera pose of a pycolmap image (``cam_from_world()`` in pycolmap 4)."""
-    cfw = image.cam_from_world
-    cfw = cfw() if callable(cfw) else cfw  # a method in pycolmap >= 3.12, a property before
+    cfw = image.cam_from_world()
     T = np.eye(4)
     T[:3, :4] = np.asarray(cfw.matrix(), dtype=np.float64)
     return T
-
-
-def face_camera(normal: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Flip normals with ``n . r > 0`` so that all face the camera: ``(H,W,3) -> (H,W,3)``."""
-    h, w = normal.shape[:2]
-    v, u = np.mgrid[0:h, 0:w]
-    r = np.stack([u, v, np.ones_like(u)], -1).astype(np.float64) @ np.linalg.inv(K).T
-    away = np.einsum("hwc,hwc->hw", normal.astype(np.float64), r) > 0
-    out = normal.copy()
-    out[away] *= -1.0
-    return out
 
 
 def sparse_confidence(track_len: np.ndarray, error: np.ndarray) -> np.ndarray:
@@ -184,11 +175,9 @@ def sparse_depth(view: View, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
         return depth, conf
     ids = np.asarray(view.point_ids, dtype=np.int64)
     X = np.asarray(scene.points, dtype=np.float64)[ids]
-    Xc = X @ view.cam_from_world[:3, :3].T + view.cam_from_world[:3, 3]
-    z = Xc[:, 2]
+    uv, z = project_world(X, view.K, view.cam_from_world)
     front = z > 1e-9
-    q = Xc[front] @ np.asarray(view.K, dtype=np.float64).T
-    uv = q[:, :2] / q[:, 2:3]
+    uv = uv[front]
     u = np.rint(uv[:, 0])
     v = np.rint(uv[:, 1])
     inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
@@ -229,8 +218,7 @@ def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool
     """Views (image, K, pose, point_ids) and points of the model in ``ws``; maps not read."""
     model_dir = find_model(ws)
     rec = load_reconstruction(model_dir)
-    # pycolmap >= 3.12: has_pose; before: registered
-    reg = [im for im in rec.images.values() if getattr(im, "has_pose", getattr(im, "registered", True))]
+    reg = [im for im in rec.images.values() if im.has_pose]
     if not reg:
         raise IdnError("COLMAP model has no registered images", model_dir)
     if require_points and rec.num_points3D() == 0:
@@ -279,7 +267,9 @@ def read_normal_map(path: Path, K: np.ndarray, hw: tuple[int, int]) -> np.ndarra
     if n.ndim != 3 or n.shape[2] != 3:
         raise IdnError(f"normal map must have 3 channels, has shape {n.shape}", path)
     check_shape(n, hw, path, "normal map")
-    return face_camera(clean(n, "normal"), K).astype(np.float32)
+    # flip normals that point away from the camera (the one rule: geometry.face_camera)
+    nt = face_camera(map_tensor(clean(n, "normal"), dtype=torch.float64), matrix_tensor(K, dtype=torch.float64))
+    return nt[0].permute(1, 2, 0).numpy().astype(np.float32)
 
 
 def read_colmap(workspace: str | Path, input: str = "auto", images: Sequence[str] | None = None) -> Scene:

@@ -162,11 +162,13 @@ def _read_exr(path: Path, kind: str) -> np.ndarray:
 
 # ---------------------------------------------------------------------------------------- PNG
 
-def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path) -> bytes:
+def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_missing: bool = False) -> bytes:
     if kind == "depth":
         if not depth_scale > 0:
             raise ValueError(f"depth_scale must be > 0, got {depth_scale}")
         d = np.where(np.isfinite(a) & (a > 0), a, 0.0).astype(np.float64) * depth_scale
+        if far_missing:  # the 16-bit copy cannot hold it: "missing" there, exact in .bin/.exr/.npy
+            d = np.where(d > _U16 + 0.5, 0.0, d)
         top = float(d.max(initial=0.0))
         if top > _U16 + 0.5:
             raise IdnError(f"depth up to {top / depth_scale:.4g} does not fit a 16-bit png at depth_scale "
@@ -211,7 +213,8 @@ def _read_png(path: Path, kind: str, depth_scale: float) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------- public
 
-def save_map(path: str | Path, array: np.ndarray, *, kind: str = "depth", depth_scale: float = 1000.0) -> None:
+def save_map(path: str | Path, array: np.ndarray, *, kind: str = "depth", depth_scale: float = 1000.0,
+             png_far_missing: bool = False) -> None:
     """Write a depth / normal / confidence map in the format given by the suffix, atomically.
 
     Args:
@@ -220,6 +223,8 @@ def save_map(path: str | Path, array: np.ndarray, *, kind: str = "depth", depth_
             in the camera frame, or confidence ``(H, W)`` in [0, 1].
         kind: ``"depth"``, ``"normal"`` or ``"confidence"``.
         depth_scale: PNG only: stored value = round(depth * depth_scale).
+        png_far_missing: PNG only: depth beyond the 16-bit range is stored as 0 (missing) instead
+            of raising; the other formats always keep every value.
     Raises:
         IdnError: unknown suffix, a wrong shape, or depth too large for 16-bit PNG.
     """
@@ -237,7 +242,7 @@ def save_map(path: str | Path, array: np.ndarray, *, kind: str = "depth", depth_
     elif s == ".pfm":
         write_bytes_atomic(path, _encode_pfm(a))
     elif s == ".png":
-        write_bytes_atomic(path, _encode_png(a, kind, depth_scale, path))
+        write_bytes_atomic(path, _encode_png(a, kind, depth_scale, path, png_far_missing))
     else:
         colmap_dense.write_array(path, a)
 

@@ -1,4 +1,4 @@
-"""Posed-image folders -> :class:`~idnrefine.io.view.Scene` (for ``mvs``, training, evaluation).
+"""Posed-image folders -> :class:`~idnrefine.records.Scene` (for ``mvs``, training, evaluation).
 
 Depth that comes with these layouts is ground truth (a depth sensor), so it goes to
 ``View.gt_depth`` in metres (0 = none; NaN/inf/negative also become 0); ``View.depth`` stays None.
@@ -46,10 +46,11 @@ import cv2
 import numpy as np
 
 from idnrefine.errors import IdnError
+from idnrefine.geometry import scale_intrinsics
 from idnrefine.io.atomic import write_bytes_atomic, write_text_atomic
 from idnrefine.io.colmap import read_image
 from idnrefine.io.maps import check_shape, load_map, save_map
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 LAYOUTS = ("idn", "deepvideomvs", "scannet", "tum")
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -248,11 +249,6 @@ def _read_deepvideomvs(folder: Path, frames) -> Scene:
 
 # ----------------------------------------------------------------------------------- scannet
 
-def _scale_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
-    return S @ K
-
-
 def _read_scannet(folder: Path, frames) -> Scene:
     paths = _images_in(folder / "color")
     if not paths:
@@ -276,7 +272,7 @@ def _read_scannet(folder: Path, frames) -> Scene:
             gt = load_map(dp, kind="depth", depth_scale=MM)
             h, w = gt.shape
             if (h, w) != img.shape[:2]:
-                K = _scale_K(Kc, w / img.shape[1], h / img.shape[0])
+                K = scale_intrinsics(Kc, w / img.shape[1], h / img.shape[0])
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         views.append(View(name=names[i], image=img, K=K, cam_from_world=_pose_c2w(T, ppath),
                           image_path=paths[i], gt_depth=gt, meta={"layout": "scannet"}))

@@ -13,7 +13,11 @@
       maps/format.json                     the PNG depth scale
       previews/NAME.png                    strip: image | input depth | depth | normal | confidence
       previews/NAME.{depth,normal,confidence}.png
-      summary.json
+      mvs/initial/NAME.npz                 ``idnrefine mvs``: the predictor's maps (resume cache)
+      summary.json                         docs/formats.md: one schema for ``colmap`` and ``mvs``
+
+:class:`WorkspaceLayout` names every one of these paths and reads back what the workspace itself
+wrote (the format note, the summary, cached predictions); :class:`OutputWorkspace` writes them.
 
 ``pycolmap.stereo_fusion(out, ROOT, input_type="geometric")`` runs on it unchanged. COLMAP's
 fusion picks the neighbours of each image from the sparse points they share, so ``sparse/``
@@ -46,9 +50,10 @@ from idnrefine.io.colmap import _model_views, read_normal_map
 from idnrefine.io.maps import check_shape, clean, save_map
 from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, preview_strip, save_png,
                                   strip_range, STRIP_MAX_WIDTH)
-from idnrefine.io.view import Scene
+from idnrefine.geometry import camera_to_world, project_world, unproject_pixels
+from idnrefine.records import Scene
 
-MAP_FORMATS = ("png", "exr", "npy", "pfm")
+from idnrefine.options import MAP_FORMATS
 _KIND_SUFFIX = {"png": ".png", "exr": ".exr", "npy": ".npy", "pfm": ".pfm"}
 
 
@@ -85,24 +90,18 @@ def points_from_depth(scene: Scene, max_per_view: int = 1000, rel_tol: float = 0
         vv, uu = np.mgrid[step // 2:h:step, step // 2:w:step]
         z = np.asarray(d, np.float64)[vv, uu]
         ok = np.isfinite(z) & (z > 0)
-        pix = np.stack([uu[ok], vv[ok], np.ones(ok.sum())], 1).astype(np.float64)
-        Pc = pix @ np.linalg.inv(v.K).T * z[ok][:, None]
-        T = v.cam_from_world
-        chunks.append((Pc - T[:3, 3]) @ T[:3, :3])  # world = R^T (P - t)
+        Pc = unproject_pixels(uu[ok], vv[ok], z[ok], v.K)
+        chunks.append(camera_to_world(Pc, v.cam_from_world))
     if not chunks:
         return None, [None] * len(scene.views)
     pts = np.concatenate(chunks)
     ids = []
     for v in scene.views:
-        T = v.cam_from_world
-        Xc = pts @ T[:3, :3].T + T[:3, 3]
-        z = Xc[:, 2]
+        uv, z = project_world(pts, v.K, v.cam_from_world)
         front = z > 1e-9
-        q = Xc @ np.asarray(v.K, np.float64).T
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.rint(q[:, 0] / q[:, 2])
-            r = np.rint(q[:, 1] / q[:, 2])
-        ok = front & (u >= 0) & (u < v.width) & (r >= 0) & (r < v.height)
+        u, r = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+        with np.errstate(invalid="ignore"):  # NaN behind the camera
+            ok = front & (u >= 0) & (u < v.width) & (r >= 0) & (r < v.height)
         d = v.depth
         if d is not None:
             sel = np.flatnonzero(ok)
@@ -113,22 +112,14 @@ def points_from_depth(scene: Scene, max_per_view: int = 1000, rel_tol: float = 0
     return pts, ids
 
 
-class OutputWorkspace:
-    """Writer of the output workspace (layout in the module docstring).
+class WorkspaceLayout:
+    """The paths of an output workspace (module docstring) and what it reads back of its own.
 
-    Args:
-        root: the workspace folder (created).
-        overwrite: rewrite views that are already done (default: keep them, for resume).
-        depth_scale: depth scale of the PNG copies in ``maps/`` (metres = value / depth_scale).
+    Creates nothing: readers (``read_output_workspace``, resume) use it on existing folders.
     """
 
-    def __init__(self, root: str | Path, *, overwrite: bool = False, depth_scale: float = 1000.0) -> None:
+    def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
-        self.overwrite = bool(overwrite)
-        self.depth_scale = float(depth_scale)
-        if self.root.exists() and not self.root.is_dir():
-            raise IdnError("output workspace exists and is not a folder", self.root)
-        self.root.mkdir(parents=True, exist_ok=True)
 
     # --------------------------------------------------------------------------- paths
     def depth_path(self, name: str) -> Path:
@@ -145,6 +136,75 @@ class OutputWorkspace:
 
     def map_path(self, name: str, kind: str, fmt: str) -> Path:
         return self.root / "maps" / f"{name}.{kind}{_KIND_SUFFIX[fmt]}"
+
+    def format_note_path(self) -> Path:
+        return self.root / "maps" / "format.json"
+
+    def summary_path(self) -> Path:
+        return self.root / "summary.json"
+
+    def prediction_path(self, name: str) -> Path:
+        return self.root / "mvs" / "initial" / f"{name}.npz"
+
+    # ----------------------------------------------------------------- reading back its own files
+    def is_done(self, name: str) -> bool:
+        """True when all maps of the view and its preview strip (written last) exist."""
+        return all(p.is_file() for p in (self.depth_path(name), self.normal_path(name),
+                                         self.confidence_path(name), self.preview_path(name)))
+
+    def read_depth_scale(self) -> float | None:
+        """The PNG depth scale stated in ``maps/format.json``, or None (absent or unreadable)."""
+        try:
+            return float(json.loads(self.format_note_path().read_text())["depth_scale"])
+        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError):
+            return None
+
+    def read_summary(self) -> dict | None:
+        """``summary.json`` as a dict, or None (absent or unreadable)."""
+        try:
+            s = json.loads(self.summary_path().read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        return s if isinstance(s, dict) else None
+
+    def load_prediction(self, name: str) -> dict[str, np.ndarray] | None:
+        """A cached ``mvs`` prediction (``depth``, ``normal``, ``confidence``, ...), or None."""
+        p = self.prediction_path(name)
+        if not p.is_file():
+            return None
+        try:
+            with np.load(p, allow_pickle=False) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError, EOFError):  # a corrupt cache is recomputed
+            return None
+
+
+class OutputWorkspace(WorkspaceLayout):
+    """Writer of the output workspace (layout in the module docstring).
+
+    Args:
+        root: the workspace folder (created).
+        overwrite: rewrite views that are already done (default: keep them, for resume).
+        depth_scale: depth scale of the PNG copies in ``maps/`` (metres = value / depth_scale).
+    """
+
+    def __init__(self, root: str | Path, *, overwrite: bool = False, depth_scale: float = 1000.0) -> None:
+        super().__init__(root)
+        self.overwrite = bool(overwrite)
+        self.depth_scale = float(depth_scale)
+        if self.root.exists() and not self.root.is_dir():
+            raise IdnError("output workspace exists and is not a folder", self.root)
+        self.root.mkdir(parents=True, exist_ok=True)
+
+    def save_prediction(self, name: str, arrays: dict[str, np.ndarray]) -> Path:
+        """Cache an ``mvs`` prediction (compressed ``.npz``, atomically)."""
+        from idnrefine.io.atomic import atomic_path
+
+        path = self.prediction_path(name)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez_compressed(f, **arrays)
+        return path
 
     # --------------------------------------------------------------------------- scene
     def init_from_scene(self, scene: Scene) -> None:
@@ -203,29 +263,20 @@ class OutputWorkspace:
                 cam_ids[key] = cid
                 cam = pycolmap.Camera(camera_id=cid, model="PINHOLE", width=v.width, height=v.height,
                                       params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
-                if hasattr(rec, "add_camera_with_trivial_rig"):  # pycolmap >= 3.12 (rigs and frames)
-                    rec.add_camera_with_trivial_rig(cam)
-                else:
-                    rec.add_camera(cam)
+                rec.add_camera_with_trivial_rig(cam)
             kp = np.zeros((0, 2))
             ids = np.zeros(0, np.int64)
             if points is not None and vids is not None and len(vids):
                 ids = np.asarray(vids, np.int64)
-                Xc = points[ids] @ v.cam_from_world[:3, :3].T + v.cam_from_world[:3, 3]
-                front = Xc[:, 2] > 1e-9
-                ids, Xc = ids[front], Xc[front]
-                q = Xc @ K.T
-                kp = q[:, :2] / q[:, 2:3] + 0.5  # COLMAP keypoints put pixel centres at +0.5
+                uv, z = project_world(points[ids], K, v.cam_from_world)
+                front = z > 1e-9
+                ids = ids[front]
+                kp = uv[front] + 0.5  # COLMAP keypoints put pixel centres at +0.5
                 inside = (kp[:, 0] >= 0) & (kp[:, 0] <= v.width) & (kp[:, 1] >= 0) & (kp[:, 1] <= v.height)
                 ids, kp = ids[inside], kp[inside]
             im = pycolmap.Image(name=v.name, keypoints=kp, camera_id=cam_ids[key], image_id=iid)
             pose = pycolmap.Rigid3d(np.asarray(v.cam_from_world, np.float64)[:3, :4])
-            if hasattr(rec, "add_image_with_trivial_frame"):
-                rec.add_image_with_trivial_frame(im, pose)
-            else:  # pycolmap < 3.12
-                im.cam_from_world = pose
-                rec.add_image(im)
-                rec.register_image(iid)
+            rec.add_image_with_trivial_frame(im, pose)
             obs.append(np.stack([np.full(len(ids), iid), np.arange(len(ids)), ids], 1).astype(np.int64))
         arr = np.concatenate(obs) if obs else np.zeros((0, 3), np.int64)
         if len(arr):
@@ -274,11 +325,6 @@ class OutputWorkspace:
         return pycolmap.Reconstruction(str(self.root / "sparse")).num_points3D()
 
     # --------------------------------------------------------------------------- views
-    def is_done(self, name: str) -> bool:
-        """True when all maps of the view and its preview strip (written last) exist."""
-        return all(p.is_file() for p in (self.depth_path(name), self.normal_path(name),
-                                         self.confidence_path(name), self.preview_path(name)))
-
     def write_view(self, name: str, depth: np.ndarray, normal: np.ndarray, confidence: np.ndarray, *,
                    formats: Sequence[str] = ("png",), input_depth: np.ndarray | None = None,
                    image: np.ndarray | None = None) -> dict:
@@ -319,7 +365,7 @@ class OutputWorkspace:
         for fmt in formats:
             for kind, arr in (("depth", d), ("normal", n), ("confidence", c)):
                 p = self.map_path(name, kind, fmt)
-                save_map(p, arr, kind=kind, depth_scale=self.depth_scale)
+                save_map(p, arr, kind=kind, depth_scale=self.depth_scale, png_far_missing=True)
                 paths[f"{kind}_{fmt}"] = p
         rng = strip_range(d, input_depth)
         coloured = (colorize_depth(d, *rng), colorize_normal(n), colorize_confidence(c))
@@ -333,15 +379,17 @@ class OutputWorkspace:
         return paths
 
     def _write_format_note(self) -> None:
-        note = self.root / "maps" / "format.json"
-        text = json.dumps({"depth_scale": self.depth_scale, "depth_png": "metres = value / depth_scale, 0 = missing",
+        note = self.format_note_path()
+        text = json.dumps({"depth_scale": self.depth_scale,
+                           "depth_png": "metres = value / depth_scale, 0 = missing (also where the depth exceeds "
+                                        "65535 / depth_scale: the .bin map keeps it)",
                            "confidence_png": "value / 65535", "normal_png": "n = value / 65535 * 2 - 1"}, indent=1)
         if not note.is_file() or note.read_text() != text:
             write_text_atomic(note, text)
 
     def write_summary(self, summary: dict) -> Path:
         """Write ``summary.json`` atomically (numpy scalars/arrays and Paths are converted)."""
-        return write_text_atomic(self.root / "summary.json",
+        return write_text_atomic(self.summary_path(),
                                  json.dumps(summary, indent=1, default=_json_default, sort_keys=True))
 
 
@@ -358,8 +406,7 @@ def read_output_workspace(root: str | Path, images: Sequence[str] | None = None)
         IdnError: missing/corrupt files, unknown names, maps of the wrong size.
     """
     root = Path(root)
-    ws = OutputWorkspace.__new__(OutputWorkspace)  # path helpers only; never creates folders
-    ws.root = root
+    ws = WorkspaceLayout(root)  # paths only; never creates folders
     if images is None:
         from idnrefine.io.colmap import find_model, load_reconstruction
 

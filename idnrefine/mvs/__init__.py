@@ -1,14 +1,14 @@
-"""Multi-view stereo from posed images: the plane sweep (default), the paper's network, training.
+"""Multi-view stereo from posed images: the predictor stage of ``idnrefine mvs`` (the plane sweep,
+the paper's network) and training. The run over views is ``idnrefine.pipeline.run_mvs``.
 
 Public API (imported lazily, so ``import idnrefine.mvs`` stays light)::
 
-    run_mvs(input, out, ...)                      # idnrefine mvs: predict, hybrid confidence, solver, write
-    plan_views(scene, targets, ...)               # depth ranges, source and consistency views
+    plan_views(scene, targets, ...)               # depth ranges, matching and consistency views
     predict_view(target, sources, predictor, depth_range)   # initial depth/normal/confidence (numpy)
-    refine_prediction(target, initial, neighbours)          # hybrid confidence + solver (numpy)
+    prediction_view(target, initial)              # the prediction as a View for idnrefine.refine
     plane_sweep(image, sources, K, K_src, src_from_tgt, near, far, config)   # torch, (B,C,H,W)
     PlaneSweepConfig, PlaneSweepPredictor, NetworkPredictor, IDNMVSNet, NetworkConfig
-    load_predictor(weights)                       # None -> shipped default, "planesweep", or a checkpoint
+    load_predictor(MvsOptions(...))               # the plane sweep, the shipped network or a checkpoint
     idnrefine.mvs.train.train(config)             # idnrefine train (a submodule, not re-exported)
 """
 
@@ -17,9 +17,9 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "run_mvs": "run", "plan_views": "run", "predict_view": "run", "refine_prediction": "run",
+    "plan_views": "stage", "predict_view": "stage", "prediction_view": "stage", "read_mvs_input": "stage",
     "plane_sweep": "planesweep", "PlaneSweepConfig": "planesweep", "SweepStage": "planesweep",
-    "PlaneSweepPredictor": "predictor", "Prediction": "predictor", "load_predictor": "predictor",
+    "PlaneSweepPredictor": "predictor", "Prediction": "prediction", "load_predictor": "predictor",
     "NetworkPredictor": "network", "IDNMVSNet": "network", "NetworkConfig": "network",
     "select_sources": "views", "auto_depth_range": "depth_range",
 }

@@ -18,7 +18,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from idnrefine.io.view import Scene, View
+from idnrefine.records import Scene, View
 
 #: factors by which a measured range is widened (points miss the nearest/farthest surfaces, and the
 #: near end matters most: texture-less floors close to the camera give few features; the far end is

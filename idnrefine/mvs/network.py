@@ -17,6 +17,7 @@ view in a few seconds on a CPU core pair; ``NetworkConfig.full()`` is the paper-
 from __future__ import annotations
 
 import dataclasses
+import pickle
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,7 +27,7 @@ import torch.nn.functional as F
 
 from idnrefine import geometry
 from idnrefine.mvs.planesweep import inverse_depth_planes, warp_source
-from idnrefine.mvs.predictor import Prediction
+from idnrefine.mvs.prediction import Prediction
 
 Tensor = torch.Tensor
 
@@ -219,7 +220,11 @@ def load_checkpoint(path: str | Path, device="cpu") -> tuple[IDNMVSNet, dict]:
     if not path.is_file():
         raise IdnError("weights file not found", path)
     try:
-        state = torch.load(path, map_location=device, weights_only=False)
+        # weights_only: a downloaded checkpoint must not run code; ours holds only dicts, lists, tensors
+        state = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError:
+        raise IdnError("refused: the checkpoint holds Python objects beyond tensors and plain containers "
+                       "(it could run code); only idnrefine checkpoints are loaded", path) from None
     except Exception as exc:  # torch raises many kinds for a corrupt file
         raise IdnError(f"cannot read weights ({type(exc).__name__})", path) from None
     if not isinstance(state, dict) or state.get("format") != "idnrefine-mvs":

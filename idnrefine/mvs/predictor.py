@@ -8,55 +8,16 @@ weighted by its confidence, with the fit's support as normal confidence.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
 
 import torch
 
-from idnrefine import geometry
+from idnrefine.errors import IdnError
 from idnrefine.mvs.planesweep import PlaneSweepConfig, plane_sweep
+from idnrefine.mvs.prediction import Prediction, Predictor, fitted_normals
+from idnrefine.options import MvsOptions
 
 Tensor = torch.Tensor
-
-
-@dataclass
-class Prediction:
-    """Initial geometry of a target view.
-
-    Attributes:
-        depth: ``(B, 1, H, W)``, 0 = none.
-        normal: ``(B, 3, H, W)`` unit camera-frame normals facing the camera.
-        confidence: ``(B, 1, H, W)`` depth confidence in [0, 1].
-        confidence_normal: ``(B, 1, H, W)`` normal confidence in [0, 1].
-    """
-
-    depth: Tensor
-    normal: Tensor
-    confidence: Tensor
-    confidence_normal: Tensor
-
-
-class Predictor(Protocol):
-    """What :func:`idnrefine.mvs.run.predict_view` needs from a predictor."""
-
-    name: str
-
-    def __call__(self, image: Tensor, sources: Tensor, K: Tensor, K_src: Tensor, src_from_tgt: Tensor,
-                 depth_min: float, depth_max: float) -> Prediction:
-        """Args: ``image (B,3,H,W)`` RGB 0-255, ``sources (B,S,3,H,W)``, ``K (B,3,3)``,
-        ``K_src (B,S,3,3)``, ``src_from_tgt (B,S,4,4)``, the depth range."""
-        ...
-
-
-def fitted_normals(depth: Tensor, confidence: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
-    """Normals of a depth map by confidence-weighted plane fitting, and their confidence.
-
-    Returns:
-        ``normal (B, 3, H, W)`` and ``confidence (B, 1, H, W)`` = depth confidence x fit support.
-    """
-    normal, support = geometry.normals_from_depth(depth, K, weight=confidence, offsets=(1, 2, 3))
-    return normal, confidence * support
 
 
 class PlaneSweepPredictor:
@@ -75,15 +36,41 @@ class PlaneSweepPredictor:
         return Prediction(r.depth, normal, r.confidence, conf_n)
 
 
-def load_predictor(weights: str | Path | None = None, *, device: str | torch.device = "cpu",
+def load_predictor(options: MvsOptions | str | Path | None = None, *, device: str | torch.device = "cpu",
                    num_planes: int | None = None) -> Predictor:
-    """The predictor for ``--weights``: None -> the shipped default (the plane sweep unless a
-    network checkpoint is shipped in ``idnrefine/mvs/weights/``), ``"planesweep"`` -> the plane
-    sweep, a path -> the network from that checkpoint."""
+    """The predictor that :class:`~idnrefine.options.MvsOptions` asks for.
+
+    ``predictor="auto"`` is the shipped network checkpoint when one is shipped in
+    ``idnrefine/mvs/weights/``, else the plane sweep; ``weights`` loads the network from that
+    checkpoint. A string or path instead of options is a checkpoint (``"planesweep"``: the sweep).
+    """
+    if options is None:
+        options = MvsOptions()
+    elif not isinstance(options, MvsOptions):
+        spec = str(options)
+        options = MvsOptions(predictor="planesweep") if spec == "planesweep" else MvsOptions(weights=spec)
+    weights: str | Path | None = options.weights
+    if options.predictor == "planesweep":
+        return PlaneSweepPredictor()
     if weights is None:
         from idnrefine.mvs.network import default_weights
+
         weights = default_weights()
-    if weights is None or str(weights) == "planesweep":
-        return PlaneSweepPredictor()
+        if weights is None:
+            if options.predictor == "network":
+                raise IdnError("--predictor network: no checkpoint is shipped; pass --weights FILE")
+            return PlaneSweepPredictor()
     from idnrefine.mvs.network import NetworkPredictor
+
     return NetworkPredictor.from_checkpoint(weights, device=device, num_planes=num_planes)
+
+
+def predictor_name(options: MvsOptions) -> str:
+    """The name of the predictor :func:`load_predictor` would return, without loading it."""
+    if options.predictor == "planesweep":
+        return PlaneSweepPredictor.name
+    if options.weights is not None:
+        return "network"
+    from idnrefine.mvs.network import default_weights
+
+    return "network" if default_weights() is not None else PlaneSweepPredictor.name

@@ -44,23 +44,52 @@ import torch.nn.functional as F
 
 from idnrefine import geometry
 from idnrefine.errors import IdnError
-from idnrefine.io.view import View
+from idnrefine.records import View
 from idnrefine.mvs.network import IDNMVSNet, NetworkConfig, load_checkpoint, save_checkpoint
+from idnrefine.options import LossWeights, TrainData, TrainOptions
+from idnrefine.tensors import resolve_device
 
 Tensor = torch.Tensor
 Progress = Callable[[str, int, int], None]
 
-DEFAULTS: dict = {
-    "output": "runs/mvs", "network": "small",
-    "data": {"synthetic": True, "posed": None, "size": [256, 176], "num_sources": 2, "synthetic_size": [256, 192]},
-    "stage1_steps": 300, "stage2_steps": 50, "batch_size": 2, "lr": 1e-3, "device": "cpu", "seed": 0,
-    "checkpoint_every": 25, "max_minutes": 20.0, "solver_iterations": 5,
-    "weights": {"lambda": 0.7, "w_d": 1.0, "w_n": 3.0, "w_c": 0.2, "w_d2": 1.0, "w_n2": 3.0, "gamma": 5.0},
-}
+def options_from_mapping(raw: dict) -> TrainOptions:
+    """:class:`~idnrefine.options.TrainOptions` from a config mapping (nested ``data``, ``weights``).
+
+    The loss weight the paper calls lambda is spelled ``lambda`` in a config file.
+    """
+    names = {f.name for f in dataclasses.fields(TrainOptions)}
+    unknown = set(raw) - names
+    if unknown:
+        raise IdnError(f"unknown config keys: {', '.join(sorted(unknown))}")
+    kw = dict(raw)
+    try:
+        if isinstance(kw.get("data"), dict):
+            data = dict(kw["data"])
+            for key in ("size", "synthetic_size"):
+                if key in data:
+                    data[key] = tuple(data[key])
+            kw["data"] = TrainData(**data)
+        if isinstance(kw.get("weights"), dict):
+            w = dict(kw["weights"])
+            if "lambda" in w:
+                w["lambda_"] = w.pop("lambda")
+            kw["weights"] = LossWeights(**w)
+        return TrainOptions(**kw).check()
+    except TypeError as exc:  # an unknown nested key
+        raise IdnError(f"bad config: {exc}".splitlines()[0]) from None
 
 
-def load_config(path: str | Path | dict) -> dict:
-    """The training config with defaults filled in; IdnError for unreadable or unknown keys."""
+def options_mapping(options: TrainOptions) -> dict:
+    """The config mapping of ``options`` (JSON-ready; the inverse of :func:`options_from_mapping`)."""
+    d = dataclasses.asdict(options)
+    d["weights"]["lambda"] = d["weights"].pop("lambda_")
+    return json.loads(json.dumps(d))
+
+
+def load_config(path: str | Path | dict | TrainOptions) -> TrainOptions:
+    """The training options of a JSON/YAML config (or mapping); IdnError for unreadable or unknown keys."""
+    if isinstance(path, TrainOptions):
+        return path.check()
     if isinstance(path, dict):
         raw = path
     else:
@@ -78,16 +107,7 @@ def load_config(path: str | Path | dict) -> dict:
             raise IdnError(f"cannot parse config: {exc}".splitlines()[0], path) from None
     if not isinstance(raw, dict):
         raise IdnError("config must be a mapping", None if isinstance(path, dict) else path)
-    unknown = set(raw) - set(DEFAULTS)
-    if unknown:
-        raise IdnError(f"unknown config keys: {', '.join(sorted(unknown))}")
-    cfg = json.loads(json.dumps(DEFAULTS))
-    for k, v in raw.items():
-        if isinstance(cfg.get(k), dict) and isinstance(v, dict):
-            cfg[k].update(v)
-        else:
-            cfg[k] = v
-    return cfg
+    return options_from_mapping(raw)
 
 
 def network_config(spec) -> NetworkConfig:
@@ -121,10 +141,9 @@ class Sample:
 def _resize(view: View, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     w, h = size
     sx, sy = w / view.width, h / view.height
-    S = np.array([[sx, 0, 0.5 * sx - 0.5], [0, sy, 0.5 * sy - 0.5], [0, 0, 1.0]])
     img = cv2.resize(view.image, (w, h), interpolation=cv2.INTER_AREA)
     gt = None if view.gt_depth is None else cv2.resize(view.gt_depth, (w, h), interpolation=cv2.INTER_NEAREST)
-    return img, S @ view.K, gt
+    return img, geometry.scale_intrinsics(view.K, sx, sy), gt
 
 
 def make_sample(target: View, sources: list[View], size: tuple[int, int], rng: np.random.Generator) -> Sample | None:
@@ -233,19 +252,19 @@ def gt_confidence(depth: Tensor, normal: Tensor, gt: Tensor, gt_n: Tensor, n_mas
     return c_d.detach(), c_n.detach()
 
 
-def training_loss(model: IDNMVSNet, batch: dict, weights: dict, *, stage: int = 1,
-                  solver_iterations: int = 5) -> tuple[Tensor, dict[str, float]]:
+def training_loss(model: IDNMVSNet, batch: dict, weights: LossWeights, *, stage: int = 1,
+                  solver_iterations: int = TrainOptions.solver_iterations) -> tuple[Tensor, dict[str, float]]:
     """The stage-1 or stage-2 loss of one batch and its parts (floats, for the history)."""
     out = model(batch["image"], batch["sources"], batch["K"], batch["K_src"], batch["src_from_tgt"],
                 batch["depth_min"], batch["depth_max"])
     gt = batch["gt_depth"]
     gt_n, n_mask = gt_normals(gt, batch["K"])
     ld, ln = depth_normal_losses(out.depth, out.normal, gt, gt_n, n_mask)
-    c_d, c_n = gt_confidence(out.depth, out.normal, gt, gt_n, n_mask, weights["gamma"])
+    c_d, c_n = gt_confidence(out.depth, out.normal, gt, gt_n, n_mask, weights.gamma)
     valid = geometry.valid_depth(gt)
     lcd = _masked_mean(F.binary_cross_entropy(out.confidence.clamp(1e-6, 1 - 1e-6), c_d, reduction="none"), valid)
     lcn = _masked_mean(F.binary_cross_entropy(out.confidence_normal.clamp(1e-6, 1 - 1e-6), c_n, reduction="none"), n_mask)
-    l1 = weights["w_d"] * ld + weights["w_n"] * ln + weights["w_c"] * (lcd + lcn)
+    l1 = weights.w_d * ld + weights.w_n * ln + weights.w_c * (lcd + lcn)
     parts = {"depth": ld.item(), "normal": ln.item(), "conf_depth": lcd.item(), "conf_normal": lcn.item()}
     if stage == 1:
         parts["loss"] = l1.item()
@@ -253,8 +272,8 @@ def training_loss(model: IDNMVSNet, batch: dict, weights: dict, *, stage: int = 
     from idnrefine.solver import solve_torch
     r = solve_torch(out.depth, out.normal, batch["image"], batch["K"], c_d, c_n, iterations=solver_iterations)
     ld2, ln2 = depth_normal_losses(r.depth, r.normal, gt, gt_n, n_mask)
-    lam = weights["lambda"]
-    loss = lam * l1 + (1 - lam) * (weights["w_d2"] * ld2 + weights["w_n2"] * ln2)
+    lam = weights.lambda_
+    loss = lam * l1 + (1 - lam) * (weights.w_d2 * ld2 + weights.w_n2 * ln2)
     parts.update({"depth_solved": ld2.item(), "normal_solved": ln2.item(), "loss": loss.item()})
     return loss, parts
 
@@ -298,14 +317,14 @@ def plot_history(history: list[dict], path: Path) -> None:
             cv2.imwrite(str(tmp), img)
 
 
-def _batches(cfg: dict, rng: np.random.Generator) -> Iterator[list[Sample]]:
-    data = cfg["data"]
-    size = tuple(data["size"])
+def _batches(cfg: TrainOptions, rng: np.random.Generator) -> Iterator[list[Sample]]:
+    data = cfg.data
+    size = tuple(data.size)
     streams = []
-    if data.get("synthetic", True):
-        streams.append(synthetic_samples(tuple(data.get("synthetic_size", size)), data["num_sources"], rng))
-    if data.get("posed"):
-        streams.append(posed_samples(posed_train_views(data["posed"]), size, data["num_sources"], rng))
+    if data.synthetic:
+        streams.append(synthetic_samples(tuple(data.synthetic_size), data.num_sources, rng))
+    if data.posed:
+        streams.append(posed_samples(posed_train_views(data.posed), size, data.num_sources, rng))
     if not streams:
         raise IdnError("config selects no training data (data.synthetic false and no data.posed)")
     i = 0
@@ -313,45 +332,46 @@ def _batches(cfg: dict, rng: np.random.Generator) -> Iterator[list[Sample]]:
         # a batch comes from one stream so its images share a size
         stream = streams[i % len(streams)]
         i += 1
-        yield [next(stream) for _ in range(cfg["batch_size"])]
+        yield [next(stream) for _ in range(cfg.batch_size)]
 
 
-def train(config: str | Path | dict, *, progress: Progress | None = None,
+def train(config: str | Path | dict | TrainOptions, *, progress: Progress | None = None,
           log: Callable[[dict], None] | None = None) -> dict:
     """Train (or resume) as the config says; returns ``{"checkpoint", "steps", "history"}``.
 
     Args:
-        config: path to a JSON/YAML config or the mapping itself.
+        config: path to a JSON/YAML config, the mapping itself, or :class:`~idnrefine.options.TrainOptions`.
         progress: ``(stage, step, total)`` callback.
         log: called with each history record (step, stage, losses, seconds).
     """
     cfg = load_config(config)
-    out = Path(cfg["output"])
+    cfg_map = options_mapping(cfg)
+    out = Path(cfg.output)
     out.mkdir(parents=True, exist_ok=True)
-    device = torch.device(cfg["device"])
-    torch.manual_seed(cfg["seed"])
-    rng = np.random.default_rng(cfg["seed"])
-    model = IDNMVSNet(network_config(cfg["network"])).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
+    device = resolve_device(cfg.device)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    model = IDNMVSNet(network_config(cfg.network)).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     step, history = 0, []
     last = out / "last.pt"
     if last.is_file():
         model, state = load_checkpoint(last, device)
-        opt = torch.optim.Adam(model.parameters(), lr=cfg["lr"])
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         if state.get("optimizer"):
             opt.load_state_dict(state["optimizer"])
         step, history = int(state["step"]), list(state.get("history", []))
-        rng = np.random.default_rng(cfg["seed"] + step)
-    total = cfg["stage1_steps"] + cfg["stage2_steps"]
-    deadline = time.time() + 60.0 * float(cfg["max_minutes"])
+        rng = np.random.default_rng(cfg.seed + step)
+    total = cfg.stage1_steps + cfg.stage2_steps
+    deadline = time.time() + 60.0 * float(cfg.max_minutes)
     batches = _batches(cfg, rng)
     model.train()
     t0 = time.time()
     while step < total and time.time() < deadline:
-        stage = 1 if step < cfg["stage1_steps"] else 2
+        stage = 1 if step < cfg.stage1_steps else 2
         batch = collate(next(batches), device)
-        loss, parts = training_loss(model, batch, cfg["weights"], stage=stage,
-                                    solver_iterations=cfg["solver_iterations"])
+        loss, parts = training_loss(model, batch, cfg.weights, stage=stage,
+                                    solver_iterations=cfg.solver_iterations)
         opt.zero_grad()
         if torch.isfinite(loss):
             loss.backward()
@@ -364,15 +384,15 @@ def train(config: str | Path | dict, *, progress: Progress | None = None,
             log(rec)
         if progress:
             progress(f"train stage {stage}", step, total)
-        if step % cfg["checkpoint_every"] == 0 or step == total or step == cfg["stage1_steps"]:
-            save_checkpoint(last, model, optimizer=opt, step=step, stage=stage, train_config=cfg, history=history)
-            if step == cfg["stage1_steps"]:
-                save_checkpoint(out / "stage1.pt", model, step=step, stage=1, train_config=cfg, history=history)
+        if step % cfg.checkpoint_every == 0 or step == total or step == cfg.stage1_steps:
+            save_checkpoint(last, model, optimizer=opt, step=step, stage=stage, train_config=cfg_map, history=history)
+            if step == cfg.stage1_steps:
+                save_checkpoint(out / "stage1.pt", model, step=step, stage=1, train_config=cfg_map, history=history)
             plot_history(history, out / "loss.png")
-    save_checkpoint(last, model, optimizer=opt, step=step, train_config=cfg, history=history,
-                    stage=1 if step <= cfg["stage1_steps"] else 2)
-    final = save_checkpoint(out / "final.pt", model, step=step, train_config=cfg, history=history,
-                            stage=1 if step <= cfg["stage1_steps"] else 2)
+    save_checkpoint(last, model, optimizer=opt, step=step, train_config=cfg_map, history=history,
+                    stage=1 if step <= cfg.stage1_steps else 2)
+    final = save_checkpoint(out / "final.pt", model, step=step, train_config=cfg_map, history=history,
+                            stage=1 if step <= cfg.stage1_steps else 2)
     from idnrefine.io.atomic import write_text_atomic
     write_text_atomic(out / "history.json", json.dumps(history))
     plot_history(history, out / "loss.png")

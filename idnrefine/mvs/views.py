@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from idnrefine.io.view import View
+from idnrefine.records import View
 
 #: preferred triangulation angle and the widths below / above it, degrees. MVSNet uses 5, 1, 10 on
 #: DTU (sharp images, turntable baselines); a blurred hand-held video wants nearer partners: measured

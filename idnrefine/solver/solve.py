@@ -27,6 +27,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
+from idnrefine.options import SolverOptions, with_overrides
 from idnrefine.geometry import default_normal, norm3, normals_from_depth, rays, valid_depth
 from idnrefine.solver.affinity import MAX_COLOR_EXPONENT, bilateral_affinity
 from idnrefine.solver.pyramid import downsample, upsample_prior, want_coarser
@@ -187,15 +188,15 @@ def _initial_normals(depth: Tensor, conf_d: Tensor, image: Tensor, K: Tensor, of
 
 
 def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, conf_depth: Tensor,
-                conf_normal: Tensor | None = None, *, iterations: int = 10,
-                offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
-                sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
-                decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1, backend: str = "auto"
+                conf_normal: Tensor | None = None, options: SolverOptions | None = None, **overrides: Any
                 ) -> SolveResult:
     """The solver on batched torch tensors; see :func:`idnrefine.solver.solve`."""
-    if anchor not in ("current", "initial"):
-        raise ValueError(f"anchor must be 'current' or 'initial', got {anchor!r}")
-    backend = resolve_backend(backend, depth, normal, image, K, conf_depth, conf_normal)
+    opt = with_overrides(options, SolverOptions, overrides)
+    if opt.anchor not in ("current", "initial"):
+        raise ValueError(f"anchor must be 'current' or 'initial', got {opt.anchor!r}")
+    iterations, offsets, levels, reach = opt.iterations, tuple(opt.offsets), opt.levels, opt.reach
+    sigma_spatial, sigma_color, prior_weight = opt.sigma_spatial, opt.sigma_color, opt.prior_weight
+    backend = resolve_backend(opt.backend, depth, normal, image, K, conf_depth, conf_normal)
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be (B,1,H,W), got {tuple(depth.shape)}")
     b, _, h, w = depth.shape
@@ -210,8 +211,8 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
     estimate = normal is None
     depth, normal, conf_d, conf_n = _clean(depth, None if estimate else normal.to(dtype), conf_depth.to(dtype),
                                            None if conf_normal is None else conf_normal.to(dtype))
-    kw = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
-              anchor=anchor, decay=decay, backend=backend)
+    kw: dict[str, Any] = dict(offsets=offsets, alpha=opt.alpha, sigma_spatial=sigma_spatial,
+                              sigma_color=sigma_color, anchor=opt.anchor, decay=opt.decay, backend=backend)
 
     # level 0 is the input resolution; estimated normals are re-fitted on every level, where
     # pooled sparse points are dense enough to fit planes
@@ -257,11 +258,9 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
                        levels=n_levels)
 
 
-def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: int = 10,
-          offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
-          sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
-          decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1, device=None,
-          backend: str = "auto") -> SolveResult:
+def solve(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, conf_normal: Any = None,
+          options: SolverOptions | None = None, *, device: str | torch.device | None = None,
+          **overrides: Any) -> SolveResult:
     """Refine depth and normals with the confidence-based iterative solver.
 
     Args:
@@ -273,32 +272,19 @@ def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: 
         conf_depth: ``(B, 1, H, W)`` (or ``(H, W)``) depth confidence in [0, 1].
         conf_normal: normal confidence like ``conf_depth``; None: the depth confidence where a
             normal is given, or the plane-fit support where normals are estimated.
-        iterations: D-step/N-step pairs per pyramid level.
-        offsets: checkerboard offsets (each up, down, left, right).
-        alpha: weight of the data terms. In the D-step it weighs a pixel's own depth against the
-            sum of its neighbours' planes (each ``c c w <= 1``); in the N-step it weighs the prior
-            slopes against neighbours whose offsets are measured in pixels, so at ``α = 1`` one
-            fully confident neighbour 1 px away counts as much as the prior.
-        sigma_spatial, sigma_color: affinity ``exp(-|Δx|/σ_s - min(|ΔI|²/σ_c, 20))``.
-        levels: pyramid levels; None halves until half the pixels carry data and every hole is
-            within ``reach`` x the largest offset of data (``pyramid.want_coarser``).
-            ``levels=1`` is the paper's single-scale solver.
-        anchor: ``"current"`` or ``"initial"`` (what the data term pulls towards; module doc).
-        decay: factor on propagated confidence per step (module doc).
-        prior_weight: confidence factor of the coarser level's solution used as prior.
+        options: :class:`~idnrefine.options.SolverOptions` (iterations, offsets, alpha, sigmas,
+            levels, anchor, decay, prior_weight, reach, backend; their meaning and defaults are
+            documented there once).
+        **overrides: any of those options by name, applied on top of ``options``
+            (``solve(..., iterations=3, levels=1)``).
         device: for numpy input, the torch device to compute on (default CPU).
-        backend: ``auto`` (default: the fused kernels of ``solver.fast`` when no gradient is
-            needed, numba on CPU / Triton on CUDA; else torch), ``torch`` (differentiable
-            reference), ``numba`` or ``triton`` (forced).
     Returns:
         :class:`SolveResult`; numpy arrays ``(H, W)``, ``(H, W, 3)`` for numpy input.
     """
-    kw = dict(iterations=iterations, offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial,
-              sigma_color=sigma_color, levels=levels, anchor=anchor, decay=decay,
-              prior_weight=prior_weight, reach=reach, backend=backend)
+    opt = with_overrides(options, SolverOptions, overrides)
     if isinstance(depth, torch.Tensor):
-        return solve_torch(depth, normal, image, K, conf_depth, conf_normal, **kw)
-    res = solve_torch(*batch_of_one(depth, normal, image, K, conf_depth, conf_normal, device or "cpu"), **kw)
+        return solve_torch(depth, normal, image, K, conf_depth, conf_normal, opt)
+    res = solve_torch(*batch_of_one(depth, normal, image, K, conf_depth, conf_normal, device or "cpu"), opt)
     return numpy_result(res)
 
 

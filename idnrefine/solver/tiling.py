@@ -27,6 +27,7 @@ from typing import Any, Sequence
 
 import torch
 
+from idnrefine.options import SolverOptions, with_overrides
 from idnrefine.solver.pyramid import downsample, want_coarser
 from idnrefine.solver.solve import (SolveResult, _clean, _initial_normals, _solve_level, batch_of_one, numpy_result,
                                     resolve_backend, take_prior)
@@ -109,12 +110,9 @@ def _estimate_normals_tiled(d, cd, img, K, offsets, sigma_spatial, sigma_color, 
     return n, cn
 
 
-def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: int = 10,
-                offsets: Sequence[int] = (1, 3, 5, 10), alpha: float = 1.0, sigma_spatial: float = 5.0,
-                sigma_color: float = 50.0, levels: int | None = None, anchor: str = "current",
-                decay: float = 0.9, prior_weight: float = 0.5, reach: int = 1, device=None,
-                backend: str = "auto", max_memory_bytes: int | float | None = None,
-                tile: int | None = None) -> SolveResult:
+def solve_tiled(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, conf_normal: Any = None,
+                options: SolverOptions | None = None, *, max_memory_bytes: int | float | None = None,
+                tile: int | None = None, **overrides: Any) -> SolveResult:
     """:func:`idnrefine.solver.solve` within ``max_memory_bytes`` (default: half the available RAM).
 
     Same arguments and results as ``solve`` (numpy ``(H, W)`` / ``(H, W, 3)`` or torch ``B = 1``
@@ -122,6 +120,10 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
     :func:`halo` px, so that the result equals the untiled one up to rounding. ``tile`` forces
     the core size (even) of every level larger than it (tests, tuning).
     """
+    opt = with_overrides(options, SolverOptions, overrides)
+    iterations, offsets, levels, reach = opt.iterations, tuple(opt.offsets), opt.levels, opt.reach
+    alpha, sigma_spatial, sigma_color, anchor, decay = opt.alpha, opt.sigma_spatial, opt.sigma_color, opt.anchor, opt.decay
+    prior_weight = opt.prior_weight
     if tile is not None and (tile < 2 or tile % 2):
         raise ValueError(f"tile must be an even size >= 2, got {tile}")
     numpy_in = not isinstance(depth, torch.Tensor)
@@ -132,7 +134,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
         raise ValueError(f"solve_tiled takes one view: depth (1,1,H,W), got {tuple(depth.shape)}")
     if anchor not in ("current", "initial"):
         raise ValueError(f"anchor must be 'current' or 'initial', got {anchor!r}")
-    backend = resolve_backend(backend, depth, normal, image, K, conf_depth, conf_normal)
+    backend = resolve_backend(opt.backend, depth, normal, image, K, conf_depth, conf_normal)
     dtype = depth.dtype if depth.is_floating_point() else torch.float32
     item = torch.finfo(dtype).bits // 8
     budget = int(max_memory_bytes if max_memory_bytes is not None else default_memory())
@@ -232,9 +234,10 @@ def _tile_pixels(h: int, w: int, budget: int, itemsize: int) -> int:
     return max(int((budget - fixed) / (TILE_BYTES_PER_PX * s)), 128 * 128)
 
 
-def plan(h: int, w: int, *, iterations: int = 10, offsets: Sequence[int] = (1, 3, 5, 10),
-         max_memory_bytes: int | float, itemsize: int = 4) -> dict[str, Any]:
+def plan(h: int, w: int, *, max_memory_bytes: int | float, options: SolverOptions | None = None,
+         itemsize: int = 4) -> dict[str, Any]:
     """The tile size ``solve_tiled`` would use for the finest level (for logs and tests)."""
+    opt = options or SolverOptions()
     tile_px = _tile_pixels(h, w, int(max_memory_bytes), itemsize)
-    hal = halo(iterations, offsets, False) + 2
+    hal = halo(opt.iterations, opt.offsets, False) + 2
     return {"halo": hal, "tile_pixels": tile_px, "core": tile_size(tile_px, hal, h, w)}

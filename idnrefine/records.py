@@ -1,4 +1,4 @@
-"""The typed records that every layer past ``io/`` sees: plain numpy arrays, no files."""
+"""The records every layer passes around (the ground floor: numpy only, no files, no torch)."""
 
 from __future__ import annotations
 
@@ -83,3 +83,26 @@ class Scene:
             if v.name == name:
                 return v
         raise KeyError(name)
+
+
+@dataclass
+class RefineResult:
+    """The refined maps of one view (numpy, the view's resolution) and what happened.
+
+    Attributes:
+        name: the view's name.
+        depth: ``(H, W)`` float32, complete (0 only where nothing could be filled).
+        normal: ``(H, W, 3)`` float32 unit camera-frame normals.
+        confidence: ``(H, W)`` float32 depth confidence of the result.
+        confidence_normal: ``(H, W)`` float32 normal confidence of the result.
+        input_confidence: ``(H, W)`` float32 hybrid confidence given to the solver.
+        stats: coverage before / after, mean confidences, share of input rejected, seconds.
+    """
+
+    name: str
+    depth: np.ndarray
+    normal: np.ndarray
+    confidence: np.ndarray
+    confidence_normal: np.ndarray
+    input_confidence: np.ndarray
+    stats: dict = field(default_factory=dict)

@@ -1,0 +1,373 @@
+"""Typed options: one frozen dataclass per stage, each option with one documented default.
+
+Modelled on COLMAP's ``PatchMatchOptions`` / ``StereoFusionOptions``: the library takes these
+objects whole, the CLI builds them from its flags (``idnrefine.cli``), and nothing else states a
+default again. Every class is frozen and picklable (it travels to worker processes inside a job)
+and has a ``check()`` that raises :class:`~idnrefine.errors.IdnError` naming the option as its
+command-line flag, and returns the object so that ``opts = Opts(...).check()`` reads well.
+
+Which stage reads which class:
+
+* :class:`SolverOptions` -> ``idnrefine.solver`` (``solve``, ``solve_tiled``);
+* :class:`ConsistencyOptions` -> ``idnrefine.refine`` (hybrid confidence before the solver);
+* :class:`RunOptions` -> ``idnrefine.pipeline`` (the per-view runner of ``colmap`` and ``mvs``);
+* :class:`MvsOptions` -> ``idnrefine.pipeline``'s predictor stage (``idnrefine.mvs``);
+* :class:`TrainOptions` -> ``idnrefine.mvs.train``.
+
+The plane sweep's own parameters are ``idnrefine.mvs.planesweep.PlaneSweepConfig`` and the
+network's sizes ``idnrefine.mvs.network.NetworkConfig`` (measured there, beside their code).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, TypeVar
+
+from idnrefine.errors import IdnError
+
+T = TypeVar("T")
+
+DEVICES = ("auto", "cpu", "cuda")
+MAP_FORMATS = ("png", "exr", "npy", "pfm")
+SOLVER_BACKENDS = ("auto", "torch", "numba", "triton")
+CONSISTENCY_RULES = ("kth", "mean", "any")
+COLMAP_INPUTS = ("auto", "dense", "sparse")
+LAYOUTS = ("auto", "colmap", "idn", "deepvideomvs", "scannet", "tum")
+PREDICTORS = ("auto", "planesweep", "network")
+
+
+def flag(name: str) -> str:
+    """The command-line spelling of an option: ``max_image_size`` -> ``--max-image-size``."""
+    return "--" + name.replace("_", "-")
+
+
+def _bad(name: str, problem: str) -> IdnError:
+    return IdnError(f"{flag(name)} {problem}")
+
+
+def _at_least(name: str, value: float | None, low: float, *, integer: bool = True) -> None:
+    if value is None:
+        return
+    if integer and (isinstance(value, bool) or not isinstance(value, int)):
+        raise _bad(name, f"must be an integer, got {value!r}")
+    if not isinstance(value, (int, float)) or not math.isfinite(value) or value < low:
+        raise _bad(name, f"must be at least {low:g}, got {value!r}")
+
+
+def _within(name: str, value: float, low: float, high: float) -> None:
+    if not isinstance(value, (int, float)) or not math.isfinite(value) or not low <= value <= high:
+        raise _bad(name, f"must lie in [{low:g}, {high:g}], got {value!r}")
+
+
+def _one_of(name: str, value: Any, choices: tuple[str, ...]) -> None:
+    if value not in choices:
+        raise _bad(name, f"must be one of {', '.join(choices)}, got {value!r}")
+
+
+def with_overrides(options: T | None, cls: type[T], overrides: dict[str, Any]) -> T:
+    """``options`` (default ``cls()``) with keyword ``overrides`` applied; unknown names are a TypeError.
+
+    Lets the library keep keyword calls (``solve(..., iterations=5)``) without restating defaults.
+    """
+    base = options if options is not None else cls()
+    if not overrides:
+        return base
+    names = {f.name for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise TypeError(f"unknown {cls.__name__} option(s): {', '.join(unknown)}")
+    return dataclasses.replace(base, **overrides)  # type: ignore[type-var]
+
+
+def as_dict(options: Any) -> dict[str, Any]:
+    """JSON-ready dict of an options object (tuples become lists)."""
+    return dataclasses.asdict(options)
+
+
+# --------------------------------------------------------------------------------------- solver
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """The depth-normal solver (``docs/solver.md``; the module doc of ``idnrefine.solver.solve``).
+
+    Attributes:
+        iterations: D-step/N-step pairs per pyramid level.
+        offsets: checkerboard offsets in pixels (each up, down, left, right).
+        alpha: weight of the data terms against the neighbours' planes.
+        sigma_spatial: spatial scale of the affinity ``exp(-|dx|/sigma_s - min(|dI|^2/sigma_c, 20))``.
+        sigma_color: colour scale of the affinity (RGB 0-255).
+        levels: pyramid levels; None: halve until the trusted data is dense enough (``reach``);
+            1 is the paper's single-scale solver.
+        anchor: what the data term pulls towards: ``current`` (the reference code) or ``initial``
+            (the paper's energy: the level's input with its input confidence).
+        decay: factor on propagated confidence per step (filled confidence falls with the hops).
+        prior_weight: confidence factor of the coarser level's solution used as prior.
+        reach: holes must lie within ``reach`` x the largest offset of data at the coarsest level.
+        backend: ``auto`` (fused kernels when no gradient is needed), ``torch``, ``numba``, ``triton``.
+    """
+
+    iterations: int = 10
+    offsets: tuple[int, ...] = (1, 3, 5, 10)
+    alpha: float = 1.0
+    sigma_spatial: float = 5.0
+    sigma_color: float = 50.0
+    levels: int | None = None
+    anchor: str = "current"
+    decay: float = 0.9
+    prior_weight: float = 0.5
+    reach: int = 1
+    backend: str = "auto"
+
+    def check(self) -> SolverOptions:
+        _at_least("iterations", self.iterations, 1)
+        if not self.offsets or any(isinstance(o, bool) or not isinstance(o, int) or o < 1 for o in self.offsets):
+            raise _bad("offsets", f"must be positive integers, got {self.offsets!r}")
+        _at_least("alpha", self.alpha, 0.0, integer=False)
+        _at_least("sigma_spatial", self.sigma_spatial, 1e-6, integer=False)
+        _at_least("sigma_color", self.sigma_color, 1e-6, integer=False)
+        _at_least("levels", self.levels, 1)
+        _one_of("anchor", self.anchor, ("current", "initial"))
+        _within("decay", self.decay, 0.0, 1.0)
+        _within("prior_weight", self.prior_weight, 0.0, 1.0)
+        _at_least("reach", self.reach, 0)
+        _one_of("backend", self.backend, SOLVER_BACKENDS)
+        return self
+
+
+#: the solver settings of the per-view runner, measured on the demo scene (``tests/test_cli_demo.py``):
+#: ``anchor="initial"`` (the paper's energy): the "current" anchor lets noisy normals drag grazing
+#: surfaces away step by step (Abs Rel on well-measured pixels 0.0032 -> 0.0083; "initial": 0.0024).
+#: (``reach=1``, one more pyramid level for big holes, was measured here first and is now the
+#: solver's own default: with 2 the 40 px hole on the demo's white wall filled with wrong planes.)
+RUN_SOLVER = SolverOptions(anchor="initial")
+
+
+# ---------------------------------------------------------------------------------- consistency
+
+@dataclass(frozen=True)
+class ConsistencyOptions:
+    """The hybrid confidence fed to the solver: the input's own confidence times the geometric check.
+
+    The two presets, :data:`COLMAP_CONSISTENCY` (the default) and :data:`MVS_CONSISTENCY`, carry
+    the measured reasons for their values.
+
+    Attributes:
+        tau: relative depth tolerance of the multi-view check.
+        rule: how the sources' votes combine: ``kth`` (the ``k``-th best agreement), ``mean``, ``any``.
+        k: see ``rule``.
+        unobserved: geometric factor of a pixel that no source view can judge.
+        min_confidence: hybrid depth confidence below this becomes 0 and the pixel's depth is
+            dropped (the solver fills it from confident neighbours); 0 keeps everything.
+        judge_normals: also check normal directions against the sources' normals; False judges
+            by depth only and gives the normals the depth confidence.
+        min_angle_deg: smallest triangulation angle for a source view to be selected.
+    """
+
+    tau: float = 0.02
+    rule: str = "kth"
+    k: int = 2
+    unobserved: float = 1.0
+    min_confidence: float = 0.0
+    judge_normals: bool = True
+    min_angle_deg: float = 1.0
+
+    def check(self) -> ConsistencyOptions:
+        _at_least("tau", self.tau, 1e-9, integer=False)
+        _one_of("rule", self.rule, CONSISTENCY_RULES)
+        _at_least("k", self.k, 1)
+        _within("unobserved", self.unobserved, 0.0, 1.0)
+        _within("min_confidence", self.min_confidence, 0.0, 1.0)
+        _within("min_angle_deg", self.min_angle_deg, 0.0, 90.0)
+        return self
+
+
+#: COLMAP input: 2 % tolerance, the second-best source must agree, and a pixel no source can judge
+#: keeps its input confidence (a missing source depth is a filtered hole, not a vote).
+COLMAP_CONSISTENCY = ConsistencyOptions()
+
+#: MVS predictions (``idnrefine mvs``), chosen on hololens-000's tuning frames (docs/mvs.md):
+#:
+#: * ``tau=0.05``: plane-sweep depth on real video is good to a few percent (median 3-4 %), so 2 %
+#:   would distrust correct depth.
+#: * ``k=1``: a pixel passes if one consistency view agrees.
+#: * ``unobserved=0``: the consistency views are the target's own source views, chosen to overlap
+#:   it, so "nobody sees this point" is evidence against it: such pixels (3-7 %) had a mean Abs Rel
+#:   of 1.3-1.8 and were trusted at 1.0; with 0 the solver's Abs Rel falls 0.121 -> 0.081.
+#: * ``min_confidence=0.4``: plane-sweep outliers on texture-less surfaces are often consistent
+#:   across neighbours (they drift alike), so a soft low confidence lets them spread: keeping
+#:   rejected pixels at 0.01 instead of 0 gives Abs Rel 0.25 after the solver, against 0.08. The cut
+#:   is flat between 0.3 and 0.5 (0.2: 0.083, 0.3: 0.081, 0.4: 0.080, 0.5: 0.082).
+#: * ``judge_normals=False``: the neighbours' normals are fitted and noisy.
+MVS_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, unobserved=0.0, min_confidence=0.4, judge_normals=False)
+
+
+# ------------------------------------------------------------------------------------ the runner
+
+@dataclass(frozen=True)
+class RunOptions:
+    """The per-view runner shared by ``idnrefine colmap`` and ``idnrefine mvs``.
+
+    Attributes:
+        device: ``auto`` (CUDA when torch sees one), ``cpu`` or ``cuda``.
+        max_image_size: work at most this long side (None: the input's size); results are
+            always written at the input's size (``idnrefine.resample``).
+        images: only these target views (name, stem or index); None: every ``every``-th view.
+        every: every N-th view is a target (when ``images`` is None).
+        num_source_views: views each target's depth is checked against (the geometric
+            consistency). For ``mvs`` they are the first of its matching views.
+        formats: map copies in ``maps/`` besides the COLMAP ``.bin`` maps.
+        overwrite: redo views already done (default: resume).
+        workers: views computed in parallel by this many local processes.
+        scheduler: a Dask distributed scheduler address (``tcp://HOST:PORT``) to run the views on.
+        max_memory: solver bytes per worker on CPU; larger views are solved in tiles (None: whole).
+        solver: the solver's options (:data:`RUN_SOLVER`).
+        consistency: the hybrid confidence's options; None: the input's preset
+            (:data:`COLMAP_CONSISTENCY`, or :data:`MVS_CONSISTENCY` for predictions).
+    """
+
+    device: str = "auto"
+    max_image_size: int | None = None
+    images: tuple[str, ...] | None = None
+    every: int = 1
+    num_source_views: int = 4
+    formats: tuple[str, ...] = ("png",)
+    overwrite: bool = False
+    workers: int = 1
+    scheduler: str | None = None
+    max_memory: int | None = None
+    solver: SolverOptions = field(default_factory=lambda: RUN_SOLVER)
+    consistency: ConsistencyOptions | None = None
+
+    def check(self) -> RunOptions:
+        _one_of("device", self.device, DEVICES)
+        _at_least("max_image_size", self.max_image_size, 16)
+        _at_least("every", self.every, 1)
+        _at_least("num_source_views", self.num_source_views, 1)
+        bad = [f for f in self.formats if f not in MAP_FORMATS]
+        if bad:
+            raise _bad("formats", f"has unknown format(s) {', '.join(bad)} (choose from {', '.join(MAP_FORMATS)})")
+        _at_least("workers", self.workers, 1)
+        if self.scheduler is not None and not str(self.scheduler).strip():
+            raise _bad("scheduler", "must be an address such as tcp://HOST:PORT")
+        if self.max_memory is not None and self.max_memory < 64 * 2**20:
+            raise _bad("max_memory", f"must be at least 64M bytes, got {self.max_memory}")
+        self.solver.check()
+        if self.consistency is not None:
+            self.consistency.check()
+        return self
+
+
+@dataclass(frozen=True)
+class MvsOptions:
+    """The predictor stage of ``idnrefine mvs`` (initial depth, normal, confidence from the images).
+
+    Attributes:
+        predictor: ``auto`` (the shipped network if any, else the plane sweep), ``planesweep``,
+            or ``network`` (needs ``weights`` or a shipped checkpoint).
+        weights: a network checkpoint (implies ``network``).
+        matching_views: source images each target is matched against.
+        depth_range: ``(near, far)`` to sweep; None: per view, from the sparse points, else
+            triangulated from the poses, else 2-100x the baseline (``idnrefine.mvs.depth_range``).
+        layout: input layout (``auto`` detects it).
+        frames: read only these frames of a posed folder (sources come only from these).
+    """
+
+    predictor: str = "auto"
+    weights: str | None = None
+    matching_views: int = 3
+    depth_range: tuple[float, float] | None = None
+    layout: str = "auto"
+    frames: tuple[str, ...] | None = None
+
+    def check(self) -> MvsOptions:
+        _one_of("predictor", self.predictor, PREDICTORS)
+        if self.weights is not None and self.predictor == "planesweep":
+            raise _bad("weights", "is for the network predictor, not --predictor planesweep")
+        _at_least("matching_views", self.matching_views, 1)
+        if self.depth_range is not None:
+            lo, hi = self.depth_range
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
+                raise _bad("depth_range", f"must satisfy 0 < MIN < MAX, got {lo:g} {hi:g}")
+        _one_of("layout", self.layout, LAYOUTS)
+        return self
+
+
+# -------------------------------------------------------------------------------------- training
+
+@dataclass(frozen=True)
+class TrainData:
+    """Training data of ``idnrefine train``.
+
+    Attributes:
+        synthetic: draw synthetic textured planar scenes.
+        posed: a posed-image folder with ground-truth depth to train on too (or None).
+        size: ``(W, H)`` training crops of posed frames.
+        num_sources: source views per sample.
+        synthetic_size: ``(W, H)`` of synthetic samples.
+    """
+
+    synthetic: bool = True
+    posed: str | None = None
+    size: tuple[int, int] = (256, 176)
+    num_sources: int = 2
+    synthetic_size: tuple[int, int] = (256, 192)
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """The paper's loss weights (stage 1: ``w_d``, ``w_n``, ``w_c``; stage 2 adds the solver's)."""
+
+    # the paper's names: lambda weighs the depth against the normal confidence target
+    lambda_: float = 0.7
+    w_d: float = 1.0
+    w_n: float = 3.0
+    w_c: float = 0.2
+    w_d2: float = 1.0
+    w_n2: float = 3.0
+    gamma: float = 5.0
+
+
+@dataclass(frozen=True)
+class TrainOptions:
+    """``idnrefine train CONFIG`` (JSON or YAML with these keys; nested ``data`` and ``weights``).
+
+    Attributes:
+        output: run folder (checkpoints, history, plots).
+        network: ``small``, ``full`` or a mapping of ``NetworkConfig`` fields.
+        data: :class:`TrainData`.
+        stage1_steps: steps of stage 1 (network alone).
+        stage2_steps: steps of stage 2 (network + solver).
+        batch_size, lr, device, seed: as usual.
+        checkpoint_every: steps between checkpoints.
+        max_minutes: stop (with a checkpoint) after this long.
+        solver_iterations: solver iterations inside stage 2.
+        weights: :class:`LossWeights`.
+    """
+
+    output: str = "runs/mvs"
+    network: Any = "small"
+    data: TrainData = field(default_factory=TrainData)
+    stage1_steps: int = 300
+    stage2_steps: int = 50
+    batch_size: int = 2
+    lr: float = 1e-3
+    device: str = "cpu"
+    seed: int = 0
+    checkpoint_every: int = 25
+    max_minutes: float = 20.0
+    solver_iterations: int = 5
+    weights: LossWeights = field(default_factory=LossWeights)
+
+    def check(self) -> TrainOptions:
+        _at_least("stage1_steps", self.stage1_steps, 0)
+        _at_least("stage2_steps", self.stage2_steps, 0)
+        _at_least("batch_size", self.batch_size, 1)
+        _at_least("lr", self.lr, 1e-12, integer=False)
+        _one_of("device", self.device, ("cpu", "cuda"))
+        _at_least("checkpoint_every", self.checkpoint_every, 1)
+        _at_least("max_minutes", self.max_minutes, 0.0, integer=False)
+        _at_least("solver_iterations", self.solver_iterations, 1)
+        _at_least("num_sources", self.data.num_sources, 1)
+        return self

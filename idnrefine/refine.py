@@ -1,0 +1,127 @@
+"""One view's refinement, pure computation: hybrid confidence, then the depth-normal solver.
+
+The per-view runner (``idnrefine.pipeline``) reads views, calls :func:`refine_view` and writes the
+result; the Python API calls it directly on :class:`~idnrefine.records.View` records.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from functools import partial
+from typing import Sequence
+
+import cv2
+import numpy as np
+import torch
+
+from idnrefine import geometry
+from idnrefine.confidence.hybrid import view_confidence
+from idnrefine.errors import IdnError
+from idnrefine.options import COLMAP_CONSISTENCY, RUN_SOLVER, ConsistencyOptions, SolverOptions
+from idnrefine.records import RefineResult, View
+from idnrefine.tensors import map_tensor, matrix_tensor, resolve_device
+
+
+def fill_nearest(depth: np.ndarray, normal: np.ndarray, conf: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Last resort for pixels the solver left empty: the nearest filled pixel's values, confidence 0."""
+    hole = ~(np.isfinite(depth) & (depth > 0))
+    if not hole.any() or hole.all():
+        return depth, normal, conf
+    _, labels = cv2.distanceTransformWithLabels(hole.astype(np.uint8), cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    src = np.nonzero(~hole.ravel())[0]
+    # labels index the zero pixels of the input in raster order
+    lab_of = np.zeros(labels.max() + 1, dtype=np.int64)
+    lab_of[labels.ravel()[src]] = src
+    nearest = lab_of[labels.ravel()]
+    d = depth.ravel().copy()
+    n = normal.reshape(-1, 3).copy()
+    c = conf.ravel().copy()
+    h = hole.ravel()
+    d[h], n[h], c[h] = d[nearest[h]], n[nearest[h]], 0.0
+    return d.reshape(depth.shape), n.reshape(normal.shape), c.reshape(conf.shape)
+
+
+def _confidence(view: View, sources: Sequence[View], opt: ConsistencyOptions, dev: torch.device,
+                geometric: bool | None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """Hybrid depth / normal confidence and the depth it applies to (cut pixels dropped)."""
+    judged = view if opt.judge_normals else dataclasses.replace(view, normal=None)
+    srcs = sources if opt.judge_normals else [dataclasses.replace(s, normal=None) for s in sources]
+    conf = view_confidence(judged, srcs, device=dev, tau=opt.tau, rule=opt.rule, k=opt.k, unobserved=opt.unobserved,
+                           geometric=geometric)
+    d = map_tensor(view.depth, dev)
+    d = torch.where(geometry.valid_depth(d), d, torch.zeros_like(d))
+    c_d, c_n = conf.depth, conf.normal
+    if opt.min_confidence > 0:
+        # a low confidence still lets consistent outliers spread: drop them (MVS_CONSISTENCY's note)
+        c_d = torch.where(c_d >= opt.min_confidence, c_d, torch.zeros_like(c_d))
+        d = torch.where(c_d > 0, d, torch.zeros_like(d))
+    if not opt.judge_normals:
+        c_n = None if view.normal is None else c_d.clone()
+    return c_d, c_n, d
+
+
+def refine_view(view: View, sources: Sequence[View], *, consistency: ConsistencyOptions | None = None,
+                solver: SolverOptions | None = None, device: str | torch.device = "cpu",
+                geometric: bool | None = None, max_memory_bytes: int | None = None) -> RefineResult:
+    """Hybrid confidence against ``sources``, then the depth-normal solver.
+
+    Args:
+        view: target with ``depth`` (``normal``, ``confidence`` optional), ``image``, ``K``, pose.
+        sources: views with depth (any resolution) that the target's depth is checked against.
+        consistency: :class:`~idnrefine.options.ConsistencyOptions` (default
+            :data:`~idnrefine.options.COLMAP_CONSISTENCY`).
+        solver: :class:`~idnrefine.options.SolverOptions` (default :data:`~idnrefine.options.RUN_SOLVER`).
+        device: torch device (``auto`` resolves like the CLI).
+        geometric: use the geometric term; default: yes unless ``view.meta["input"] == "sparse"``
+            (:func:`idnrefine.confidence.view_confidence`).
+        max_memory_bytes: on CPU, solve in tiles within this many bytes
+            (:func:`idnrefine.solver.tiling.solve_tiled`; views that fit are solved whole).
+    Returns:
+        :class:`~idnrefine.records.RefineResult` at the view's resolution.
+    """
+    from idnrefine.solver import solve  # the solver is heavy to import; only refining needs it
+
+    opt = consistency or COLMAP_CONSISTENCY
+    sopt = solver or RUN_SOLVER
+    dev = resolve_device(device)
+    if max_memory_bytes is not None and dev.type == "cpu":
+        from idnrefine.solver.tiling import solve_tiled
+
+        solve = partial(solve_tiled, max_memory_bytes=max_memory_bytes)  # type: ignore[assignment]
+    t0 = time.perf_counter()
+    if view.depth is None:
+        raise IdnError(f"view {view.name} has no input depth")
+    c_d, c_n, d = _confidence(view, sources, opt, dev, geometric)
+    n = None if view.normal is None else map_tensor(view.normal, dev)
+    img = map_tensor(view.image, dev)
+    K = matrix_tensor(view.K, dev)
+    t1 = time.perf_counter()
+    res = solve(d, n, img, K, c_d, c_n, sopt)
+    if dev.type == "cuda":
+        torch.cuda.synchronize()
+    t2 = time.perf_counter()
+    depth = res.depth[0, 0].float().cpu().numpy()
+    # the solver's slopes cannot express facing normals with n_z > 0 (module doc of face_camera)
+    normal = geometry.face_camera(res.normal, K.to(res.normal.dtype))[0].permute(1, 2, 0).float().cpu().numpy()
+    conf_d = res.confidence[0, 0].float().cpu().numpy()
+    conf_n = res.confidence_normal[0, 0].float().cpu().numpy()
+    filled_by_solver = float(np.mean(np.isfinite(depth) & (depth > 0)))
+    depth, normal, conf_d = fill_nearest(depth, normal, conf_d)
+    valid_in = np.isfinite(view.depth) & (view.depth > 0)
+    c_in = c_d[0, 0].cpu().numpy()
+    stats = {
+        "height": view.height, "width": view.width,
+        "coverage_before": float(valid_in.mean()),
+        "coverage_after": float(np.mean(np.isfinite(depth) & (depth > 0))),
+        "coverage_solver": filled_by_solver,
+        "input_confidence_mean": float(c_in[valid_in].mean()) if valid_in.any() else 0.0,
+        "rejected": float(np.mean(c_in[valid_in] < 0.1)) if valid_in.any() else 0.0,
+        "mean_confidence": float(conf_d.mean()),
+        "sources": [s.name for s in sources],
+        "seconds_confidence": round(t1 - t0, 4),
+        "seconds_solve": round(t2 - t1, 4),
+        "seconds": round(time.perf_counter() - t0, 4),
+    }
+    return RefineResult(view.name, depth.astype(np.float32), normal.astype(np.float32), conf_d.astype(np.float32),
+                        conf_n.astype(np.float32), c_in.astype(np.float32), stats)
