@@ -14,7 +14,8 @@ All functions are pure torch, batched, differentiable, and run on any device and
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -373,11 +374,6 @@ def normals_from_depth(depth: Tensor, K: Tensor, weight: Tensor | None = None,
     quality = plane_fit_quality(n, S.s11, S.s12, S.s22, S.t1, S.t2, S.szz)
     support = torch.where(ok & valid, share * quality, torch.zeros_like(d))
     return n, support.clamp(0, 1)
-
-
-def depth_to_world_points(depth: Tensor, K: Tensor, cam_from_world: Tensor) -> Tensor:
-    """World points of a depth map: ``(B,1,H,W), (B,3,3), (B,4,4) -> (B,3,H,W)``."""
-    return transform_points(torch.linalg.inv(cam_from_world), unproject(depth, K))
 
 
 def face_camera(normal: Tensor, K: Tensor) -> Tensor:

@@ -23,8 +23,8 @@ pixels without any evidence get a neutral value. Everything is vectorised torch,
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 

@@ -63,13 +63,18 @@ def room() -> list[Quad]:
     """The scene's rectangles (world frame: x right, y down, z into the room; metres)."""
     W, top, floor, depth = 2.2, -1.2, 1.0, 5.0
     quads = [
-        Quad(np.array([-W, floor, -1.0]), np.array([2 * W, 0, 0.0]), np.array([0, 0, depth + 1.0]), (150, 110, 80), name="floor"),
-        Quad(np.array([-W, top, -1.0]), np.array([2 * W, 0, 0.0]), np.array([0, 0, depth + 1.0]), (190, 190, 170), name="ceiling"),
-        Quad(np.array([-W, top, depth]), np.array([2 * W, 0, 0.0]), np.array([0, floor - top, 0.0]), (90, 130, 170), name="back"),
-        Quad(np.array([-W, top, -1.0]), np.array([0, 0, depth + 1.0]), np.array([0, floor - top, 0.0]), (170, 90, 90), name="left"),
+        Quad(np.array([-W, floor, -1.0]), np.array([2 * W, 0, 0.0]), np.array([0, 0, depth + 1.0]), (150, 110, 80),
+             name="floor"),
+        Quad(np.array([-W, top, -1.0]), np.array([2 * W, 0, 0.0]), np.array([0, 0, depth + 1.0]), (190, 190, 170),
+             name="ceiling"),
+        Quad(np.array([-W, top, depth]), np.array([2 * W, 0, 0.0]), np.array([0, floor - top, 0.0]), (90, 130, 170),
+             name="back"),
+        Quad(np.array([-W, top, -1.0]), np.array([0, 0, depth + 1.0]), np.array([0, floor - top, 0.0]), (170, 90, 90),
+             name="left"),
         Quad(np.array([W, top, -1.0]), np.array([0, 0, depth + 1.0]), np.array([0, floor - top, 0.0]), (236, 236, 230),
              contrast=3.0, name="right"),
-        Quad(np.array([0.3, floor, 2.3]), np.array([1.3, 0, 0.0]), np.array([0, -0.9, 1.0]), (90, 160, 90), name="panel"),
+        Quad(np.array([0.3, floor, 2.3]), np.array([1.3, 0, 0.0]), np.array([0, -0.9, 1.0]), (90, 160, 90),
+             name="panel"),
     ]
     quads += _box(np.array([-1.3, 0.25, 2.5]), np.array([-0.35, floor, 3.3]), (200, 170, 60), "box")
     return quads
@@ -221,7 +226,8 @@ def make_demo_scene(seed: int = 0, *, num_views: int = 5, width: int = 320, heig
         junk = rng.standard_normal(normal.shape).astype(np.float32)
         nn = np.where(bad[..., None], junk, nn)
         nn /= np.maximum(np.linalg.norm(nn, axis=-1, keepdims=True), 1e-6)
-        r = np.stack([*np.meshgrid(np.arange(width), np.arange(height)), np.ones((height, width))], -1) @ np.linalg.inv(K).T
+        r = (np.stack([*np.meshgrid(np.arange(width), np.arange(height)), np.ones((height, width))], -1)
+             @ np.linalg.inv(K).T)
         nn = np.where(((nn * r).sum(-1) > 0)[..., None], -nn, nn)
         nn = np.where(keep[..., None], nn, 0.0).astype(np.float32)
 
@@ -234,6 +240,7 @@ def make_demo_scene(seed: int = 0, *, num_views: int = 5, width: int = 320, heig
     pts = []
     per_view = max(num_points // num_views, 1)
     for v in views:
+        assert v.gt_depth is not None  # set above for every demo view
         ys, xs = np.nonzero(v.gt_depth > 0)
         sel = rng.choice(ys.size, size=min(per_view, ys.size), replace=False)
         u, vv = xs[sel].astype(np.float64), ys[sel].astype(np.float64)
@@ -249,9 +256,10 @@ def make_demo_scene(seed: int = 0, *, num_views: int = 5, width: int = 320, heig
         Pw = (v.world_from_cam[:3, :3] @ Pc.T).T + v.world_from_cam[:3, 3]
         pts.append(Pw)
     P = np.concatenate(pts)
-    obs: dict[str, list] = {v.name: [] for v in views}
+    obs: dict[str, np.ndarray] = {}  # every view's entry is set below
     tracks = np.zeros(len(P), dtype=np.int64)
     for v in views:
+        assert v.gt_depth is not None
         Pc = (v.cam_from_world[:3, :3] @ P.T).T + v.cam_from_world[:3, 3]
         z = Pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -298,11 +306,13 @@ def _write_sparse(demo: DemoScene, folder: Path) -> None:
         rec.add_image_with_trivial_frame(im, pycolmap.Rigid3d(v.cam_from_world[:3, :4]))
         for k, p in enumerate(o[:, 0].astype(np.int64)):
             elements.setdefault(int(p), []).append((i + 1, k))
+    points = demo.scene.points
+    assert points is not None  # make_demo_scene always sets them
     for p, els in sorted(elements.items()):
         track = pycolmap.Track()
         for image_id, k in els:
             track.add_element(image_id, k)
-        rec.add_point3D(demo.scene.points[p], track, np.array([128, 128, 128], dtype=np.uint8))
+        rec.add_point3D(points[p], track, np.array([128, 128, 128], dtype=np.uint8))
     folder.mkdir(parents=True, exist_ok=True)
     rec.write_binary(str(folder))
 
@@ -324,7 +334,12 @@ def write_demo(root: str | Path, seed: int = 0, **kwargs) -> tuple[Path, Path, D
     demo = make_demo_scene(seed, **kwargs)
     ws = root / "colmap"
     for v in demo.scene.views:
-        write_atomic(ws / "images" / v.name, lambda p, v=v: cv2.imwrite(str(p), v.image[..., ::-1]))
+        assert v.depth is not None and v.normal is not None  # the demo's views carry noisy maps
+
+        def write_image(p: Path, rgb: np.ndarray = v.image) -> None:
+            cv2.imwrite(str(p), rgb[..., ::-1])
+
+        write_atomic(ws / "images" / v.name, write_image)
         colmap_dense.write_array(ws / "stereo" / "depth_maps" / f"{v.name}.geometric.bin", v.depth)
         colmap_dense.write_array(ws / "stereo" / "normal_maps" / f"{v.name}.geometric.bin", v.normal)
     _write_sparse(demo, ws / "sparse")

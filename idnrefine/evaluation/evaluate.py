@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -19,8 +19,8 @@ from idnrefine.io.view import Scene, View
 TABLE = (("abs_rel", "AbsRel", "{:.4f}"), ("abs_diff", "AbsDiff", "{:.4f}"), ("sq_rel", "SqRel", "{:.4f}"),
          ("rmse", "RMSE", "{:.4f}"), ("rmse_log", "RMSElog", "{:.4f}"), ("delta1", "d<1.25", "{:.3f}"),
          ("delta2", "d<1.25²", "{:.3f}"), ("delta3", "d<1.25³", "{:.3f}"), ("completeness", "complete", "{:.3f}"),
-         ("normal_mean", "n-mean°", "{:.2f}"), ("normal_median", "n-med°", "{:.2f}"), ("normal_11", "<11.25°", "{:.1f}"),
-         ("normal_22", "<22.5°", "{:.1f}"), ("normal_30", "<30°", "{:.1f}"))
+         ("normal_mean", "n-mean°", "{:.2f}"), ("normal_median", "n-med°", "{:.2f}"),
+         ("normal_11", "<11.25°", "{:.1f}"), ("normal_22", "<22.5°", "{:.1f}"), ("normal_30", "<30°", "{:.1f}"))
 
 
 def _gt_depth(v: View) -> np.ndarray | None:
@@ -65,11 +65,12 @@ def evaluate_scenes(pred: Scene, gt: Scene, *, align: bool = False, mask: Scene 
     per_view = {}
     for p, g in pairs:
         gd = _gt_depth(g)
+        assert gd is not None  # _match keeps only views with depth
         hw = gd.shape[:2]
         pd = _resize_nearest(p.depth, hw) if p.depth is not None else np.zeros(hw, np.float32)
         pn = _resize_nearest(p.normal, hw) if p.normal is not None else None
-        if p.name in masks and masks[p.name] is not None:
-            m = _resize_nearest(masks[p.name], hw)
+        if (m0 := masks.get(p.name)) is not None:
+            m = _resize_nearest(m0, hw)
             gd = np.where(np.isfinite(m) & (m > 0), gd, 0)
         # ground-truth normals where the scene has them (an output workspace, the demo), else from depth
         gn = _resize_nearest(g.normal, hw) if g.normal is not None else None
@@ -100,7 +101,8 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     heads = {k: h for k, h, _ in TABLE}
     fmts = {k: f for k, _, f in TABLE}
     label_w = max([len(l) for l in rows] + [4])
-    cells = {l: [("-" if (v := r.get(k, math.nan)) is None or not math.isfinite(v) else fmts[k].format(v)) for k in keys]
+    cells = {l: [("-" if (v := r.get(k, math.nan)) is None or not math.isfinite(v) else fmts[k].format(v))
+                 for k in keys]
              for l, r in rows.items()}
     widths = [max(len(heads[k]), *(len(c[i]) for c in cells.values())) for i, k in enumerate(keys)]
     line = " ".join([" " * label_w] + [heads[k].rjust(w) for k, w in zip(keys, widths)])

@@ -9,7 +9,7 @@ All functions take numpy arrays (the io boundary) and return plain floats.
 from __future__ import annotations
 
 import math
-from typing import Iterable
+from collections.abc import Iterable
 
 import numpy as np
 import torch

@@ -19,9 +19,9 @@ from __future__ import annotations
 import json
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
@@ -135,10 +135,12 @@ def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: f
     p = choose_params(scene, voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth,
                       min_confidence=min_confidence, device=device)
     dev = o3c.Device(p.device)
+    cpu = o3c.Device("CPU:0")  # the intrinsics and poses stay on the host
     pixels = sum(v.height * v.width for v in scene.views)
     vbg = o3d.t.geometry.VoxelBlockGrid(
         attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
-        attr_channels=((1), (1), (3)), voxel_size=p.voxel_size, block_resolution=16,
+        attr_channels=(o3c.SizeVector([1]), o3c.SizeVector([1]), o3c.SizeVector([3])),
+        voxel_size=p.voxel_size, block_resolution=16,
         block_count=_initial_blocks(pixels, p.device), device=dev)
     n = len(scene.views)
     for i, v in enumerate(scene.views):
@@ -149,10 +151,11 @@ def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: f
             d = np.where(v.confidence >= p.min_confidence, d, 0).astype(np.float32)
         if not (d > 0).any():
             continue
-        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d), device=dev))
-        color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(v.image.astype(np.float32) / 255.0), device=dev))
-        K = o3c.Tensor(np.asarray(v.K, dtype=np.float64))
-        T = o3c.Tensor(np.asarray(v.cam_from_world, dtype=np.float64))
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(d), dtype=o3c.float32, device=dev))
+        rgb = np.ascontiguousarray(v.image.astype(np.float32) / 255.0)
+        color = o3d.t.geometry.Image(o3c.Tensor(rgb, dtype=o3c.float32, device=dev))
+        K = o3c.Tensor(np.asarray(v.K, dtype=np.float64), dtype=o3c.float64, device=cpu)
+        T = o3c.Tensor(np.asarray(v.cam_from_world, dtype=np.float64), dtype=o3c.float64, device=cpu)
         blocks = vbg.compute_unique_block_coordinates(depth, K, T, 1.0, p.max_depth, p.trunc_voxels)
         vbg.integrate(blocks, depth, color, K, T, 1.0, p.max_depth, p.trunc_voxels)
         if progress:
@@ -193,12 +196,13 @@ def fuse_workspace(root: str | Path, mesh_path: str | Path, *, points_path: str 
     if nv == 0:
         raise IdnError("fusion produced an empty mesh (try a larger --voxel-size or a lower --min-confidence)", root)
     with atomic_path(mesh_path) as tmp:
-        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):
+        # str, not Path: open3d 0.18 takes only str; newer stubs say os.PathLike
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False):  # type: ignore[arg-type]
             raise IdnError("could not write the mesh", mesh_path)
     if points_path is not None:
         points_path = Path(points_path)
         with atomic_path(points_path) as tmp:
-            if not o3d.io.write_point_cloud(str(tmp), cloud):
+            if not o3d.io.write_point_cloud(str(tmp), cloud):  # type: ignore[arg-type]
                 raise IdnError("could not write the point cloud", points_path)
     V = np.asarray(mesh.vertices)
     summary = {

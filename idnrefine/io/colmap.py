@@ -36,8 +36,8 @@ so a 2-view point counts 0.39, a 5-view point 0.86, and an error of 2 px divides
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -47,8 +47,6 @@ from idnrefine.io import colmap_dense
 from idnrefine.io.maps import check_shape, clean
 from idnrefine.io.view import Scene, View
 
-#: camera models that are pinhole by construction
-PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE")
 #: scale of the reprojection error in the sparse confidence, in pixels
 ERROR_SCALE_PX = 2.0
 #: scale of the track length in the sparse confidence (views beyond the first two)

@@ -180,8 +180,8 @@ def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path) -> byt
         img = np.rint((n + 1.0) * 0.5 * _U16).astype(np.uint16)[..., ::-1]  # cv2 writes BGR
     # lossless at any setting; Huffman-only measured fastest and smallest on 16-bit maps (the LZ77
     # matches of deflate find little in noisy low bytes): a 640x480 normal map 57 -> 34 ms
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 1,
-                                                              cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
+                                                              cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
     if not ok:
         raise IdnError("PNG encoding failed", path)
     return buf.tobytes()

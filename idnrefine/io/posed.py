@@ -39,8 +39,8 @@ folder name, else the ROS default (525, 525, 319.5, 239.5).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -150,8 +150,8 @@ def _read_idn(folder: Path, frames) -> Scene:
         meta = json.loads(cj.read_text())
         entries = meta["frames"]
         scale = float(meta.get("depth_scale", MM))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
-        raise IdnError(f"not a valid idn cameras.json ({type(e).__name__}: {e})", cj) from None
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as ex:
+        raise IdnError(f"not a valid idn cameras.json ({type(ex).__name__}: {ex})", cj) from None
     names = [str(e.get("name", "")) for e in entries]
     views = []
     for i in _select(names, frames, folder):

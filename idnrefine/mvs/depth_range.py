@@ -63,7 +63,7 @@ def triangulate_depths(target: View, source: View, max_features: int = 2000,
     Returns:
         ``(M,)`` positive depths (may be empty).
     """
-    sift = cv2.SIFT_create(nfeatures=max_features)
+    sift = cv2.SIFT.create(nfeatures=max_features)
     k1, d1 = sift.detectAndCompute(_gray(target.image), None)
     k2, d2 = sift.detectAndCompute(_gray(source.image), None)
     if d1 is None or d2 is None or len(k1) < 8 or len(k2) < 8:
@@ -72,8 +72,8 @@ def triangulate_depths(target: View, source: View, max_features: int = 2000,
     good = [m[0] for m in matches if len(m) == 2 and m[0].distance < 0.8 * m[1].distance]
     if len(good) < 8:
         return np.zeros(0)
-    p1 = np.float64([k1[m.queryIdx].pt for m in good]).T  # (2, M)
-    p2 = np.float64([k2[m.trainIdx].pt for m in good]).T
+    p1 = np.array([k1[m.queryIdx].pt for m in good], dtype=np.float64).T  # (2, M)
+    p2 = np.array([k2[m.trainIdx].pt for m in good], dtype=np.float64).T
     # the known pose gives the fundamental matrix: matches off their epipolar line are wrong
     T = source.cam_from_world @ np.linalg.inv(target.cam_from_world)
     R, t = T[:3, :3], T[:3, 3]
@@ -108,7 +108,8 @@ def auto_depth_range(target: View, sources: list[View], scene: Scene) -> tuple[t
         return r, "sparse-points"
     z = np.concatenate([triangulate_depths(target, s) for s in sources[:2]]) if sources else np.zeros(0)
     if z.size >= MIN_POINTS:
-        return (*_widen(*np.percentile(z, [RANGE_PERCENTILE, 100 - RANGE_PERCENTILE])), float(np.median(z))), "triangulated"
+        lo_hi = _widen(*np.percentile(z, [RANGE_PERCENTILE, 100 - RANGE_PERCENTILE]))
+        return (*lo_hi, float(np.median(z))), "triangulated"
     if sources:
         base = float(np.linalg.norm(target.center - sources[0].center))
     else:

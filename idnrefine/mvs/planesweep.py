@@ -21,8 +21,8 @@ Tensors are ``(B, C, H, W)``; images are RGB in [0, 255].
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import torch
 import torch.nn.functional as F
@@ -359,10 +359,12 @@ def plane_sweep(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_fr
             src = F.interpolate(sources.flatten(0, 1), (sh_s, sw_s), mode="area").view(b, -1, 3, sh_s, sw_s)
             ks = geometry.scale_intrinsics(K_s.flatten(0, 1), sw_s / ws, sh_s / hs).view(b, -1, 3, 3)
         if inv is None:
-            planes = inverse_depth_planes(depth_min, depth_max, stage.planes, device=image_t.device, dtype=image_t.dtype)
+            planes = inverse_depth_planes(depth_min, depth_max, stage.planes, device=image_t.device,
+                                          dtype=image_t.dtype)
             hyp = planes.view(1, -1, 1, 1).expand(b, -1, sh, sw)
             prev_step = float(planes[0] - planes[1])
         else:
+            assert prev_step is not None  # set with inv by the previous stage
             centre = F.interpolate(inv, (sh, sw), mode="bilinear", align_corners=False)
             half = stage.radius * prev_step
             t = torch.linspace(1.0, -1.0, stage.planes, device=image_t.device, dtype=image_t.dtype).view(1, -1, 1, 1)
@@ -384,6 +386,7 @@ def plane_sweep(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_fr
             conf = F.interpolate(conf, (sh, sw), mode="bilinear", align_corners=False) * \
                 cost_confidence(cost, idx, config.tau, config.band).sqrt()
         seen = n_valid.gather(1, idx) > 0
+    assert inv is not None, "PlaneSweepConfig.stages is empty"
     if inv.shape[-2:] != (h, w):
         inv = F.interpolate(inv, (h, w), mode="bilinear", align_corners=False)
         conf = F.interpolate(conf, (h, w), mode="bilinear", align_corners=False)

@@ -41,12 +41,13 @@ import math
 import os
 import threading
 import warnings
-from typing import NamedTuple, Sequence
+from collections.abc import Sequence
+from typing import Any, NamedTuple, cast
 
 import numpy as np
 import torch
 
-from idnrefine.geometry import SLOPE_LIMIT, FIT_SPREAD, neighbour_offsets
+from idnrefine.geometry import FIT_SPREAD, SLOPE_LIMIT, neighbour_offsets
 from idnrefine.solver.affinity import MAX_COLOR_EXPONENT
 from idnrefine.solver.steps import MAX_DEPTH_RATIO, PLANE_EPS
 
@@ -65,15 +66,15 @@ try:  # numba is a dependency, but keep the package importable where its build i
     if "NUMBA_THREADING_LAYER" not in os.environ and "NUMBA_THREADING_LAYER_PRIORITY" not in os.environ:
         # measured on the dev machine: numba's OpenMP layer ran prange loops on one thread
         # (CPU time = wall time with 2 threads); the workqueue layer uses both cores (1.7x)
-        numba.config.THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]
+        cast(Any, numba.config).THREADING_LAYER_PRIORITY = ["tbb", "workqueue", "omp"]  # set from env at runtime
 except Exception:  # pragma: no cover - exercised only without numba
     HAVE_NUMBA = False
-    numba = None
+    numba = None  # type: ignore[assignment]
 
     def njit(*a, **k):  # type: ignore[no-redef]
         return (lambda f: f) if not (a and callable(a[0])) else a[0]
 
-    prange = range  # type: ignore[assignment]
+    prange = range  # type: ignore[misc]
 
 
 def _jit(fn):
@@ -501,7 +502,8 @@ def _upsample_kernel(dc, nc, cdc, cnc, imgc, imgf, kinv_c, kinv_f, sigma_color, 
                     gy = np.float64(N1[j])
                     gz = np.float64(N2[j])
                     fj = np.float64(j)
-                    pnum = gx * (kinv_c[0, 0] * fj + cy0) + gy * (kinv_c[1, 0] * fj + cy1) + gz * (kinv_c[2, 0] * fj + cy2)
+                    pnum = (gx * (kinv_c[0, 0] * fj + cy0) + gy * (kinv_c[1, 0] * fj + cy1)
+                            + gz * (kinv_c[2, 0] * fj + cy2))
                     fx = kinv_f[0, 0] * x + fy0
                     fyy = kinv_f[1, 0] * x + fy1
                     fz = kinv_f[2, 0] * x + fy2
@@ -660,7 +662,7 @@ def _require_numba() -> None:
 def set_threads(n: int) -> None:
     """Threads of the numba kernels (a worker process of ``idnrefine.parallel`` sets 1)."""
     if HAVE_NUMBA:
-        numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+        numba.set_num_threads(max(1, min(int(n), cast(Any, numba.config).NUMBA_NUM_THREADS)))
 
 
 class CompactAffinity(NamedTuple):
@@ -742,7 +744,7 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
     focal = torch.sqrt(K[:, 0, 0] * K[:, 1, 1])
     outs = []
     for i in range(depth.shape[0]):
-        def arr(t: Tensor) -> np.ndarray:
+        def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
         d = arr(depth[:, 0]).copy()
@@ -779,7 +781,8 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
                       SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, False)
         del d_next, cd_next
         outs.append((d, n, cd, cn))
-    return _stack(outs, depth.device)
+    d_t, n_t, cd_t, cn_t = _stack(outs, depth.device)
+    return d_t, n_t, cd_t, cn_t
 
 
 def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, conf_n_c: Tensor, image_c: Tensor,
@@ -803,7 +806,7 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
         ixs[ox] = np.clip(ix, 0, wc - 1)
     outs = []
     for i in range(depth_c.shape[0]):
-        def arr(t: Tensor) -> np.ndarray:
+        def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
         d = np.empty((hf, wf), np_dtype)
@@ -816,7 +819,8 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
                          float(sigma_color), float(max_color_exponent), PLANE_EPS, MAX_DEPTH_RATIO, ixs, wxs,
                          d, n, cd, cn)
         outs.append((d, n, cd, cn))
-    return _stack(outs, depth_c.device)
+    d_t, n_t, cd_t, cn_t = _stack(outs, depth_c.device)
+    return d_t, n_t, cd_t, cn_t
 
 
 def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
@@ -830,7 +834,7 @@ def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tens
     h2, w2 = next_size(*depth.shape[-2:])
     outs = []
     for i in range(depth.shape[0]):
-        def arr(t: Tensor) -> np.ndarray:
+        def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
         img = arr(image)
@@ -840,7 +844,8 @@ def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tens
             _downsample_nb(arr(depth[:, 0]), arr(normal), arr(conf_d[:, 0]), arr(conf_n[:, 0]), img, float(SHARPNESS),
                            *o)
         outs.append(o)
-    return (*_stack(outs, depth.device), scale_intrinsics(K, 0.5))
+    d_t, n_t, cd_t, cn_t, img_t = _stack(outs, depth.device)
+    return d_t, n_t, cd_t, cn_t, img_t, scale_intrinsics(K, 0.5)
 
 
 def numba_available() -> bool:

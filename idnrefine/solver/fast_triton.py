@@ -12,7 +12,7 @@ compiled. No timing on a GPU has been taken yet (``benchmarks/solver.py --device
 from __future__ import annotations
 
 import os
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
@@ -31,11 +31,6 @@ try:
     HAVE_TRITON = True
 except Exception:  # pragma: no cover - CPU builds of torch ship no triton
     HAVE_TRITON = False
-
-
-def interpreted() -> bool:
-    """Whether Triton runs in its CPU interpreter (tests without a GPU)."""
-    return os.environ.get("TRITON_INTERPRET", "") == "1"
 
 
 def available() -> bool:

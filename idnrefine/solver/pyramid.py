@@ -100,11 +100,6 @@ def downsample(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, im
     return d2, n2, cd2, cn2, img2, scale_intrinsics(K, 0.5)
 
 
-def upsample_nearest(x: Tensor, h: int, w: int) -> Tensor:
-    """Each fine pixel takes its 2x2 parent: ``(B, C, h', w') -> (B, C, h, w)``."""
-    return x.repeat_interleave(2, -2).repeat_interleave(2, -1)[..., :h, :w]
-
-
 def upsample_prior(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, conf_n_c: Tensor, image_c: Tensor,
                    K_c: Tensor, image_f: Tensor, K_f: Tensor, sigma_color: float, max_color_exponent: float
                    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -141,7 +136,7 @@ def upsample_prior(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, conf_n_c
             wx = (1 - (uc - ix).abs()) * ((ix >= 0) & (ix < wc)).to(dt)
             iy_, ix_ = iy.clamp(0, hc - 1).long(), ix.clamp(0, wc - 1).long()
 
-            def g(x: Tensor) -> Tensor:
+            def g(x: Tensor, iy_: Tensor = iy_, ix_: Tensor = ix_) -> Tensor:
                 return x[:, :, iy_[:, None], ix_[None, :]]
 
             d_g, n_g, cd_g, cn_g = g(depth_c), g(normal_c), g(conf_d_c), g(conf_n_c)

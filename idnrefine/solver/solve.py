@@ -7,8 +7,8 @@ Choices this implementation makes where docs/solver.md leaves them open (also in
 * **Evolving confidence.** After each D-step a pixel's depth confidence is raised to
   ``γ · support`` when that is higher, ``support = Σ_j c_d,j w_ij / Σ_j w_ij`` over the neighbours
   whose planes reached it (the normalised weight that supported it); after each N-step the normal
-  confidence likewise with ``min(c_d,i, Σ_j c_d,j w_ij / Σ_j w_ij)``. ``γ = decay < 1`` makes filled confidence fall off with
-  the number of hops from a measurement, so the output confidence means something.
+  confidence likewise with ``min(c_d,i, Σ_j c_d,j w_ij / Σ_j w_ij)``. ``γ = decay < 1`` makes filled confidence fall
+  off with the number of hops from a measurement, so the output confidence means something.
 * **Anchor.** ``anchor="current"`` (default, as the reference code): the data term pulls towards
   the current estimate with the current (evolved) confidence. ``anchor="initial"`` (the paper's
   energy): it pulls towards the level's initial estimate with its initial confidence.
@@ -21,8 +21,9 @@ Choices this implementation makes where docs/solver.md leaves them open (also in
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -179,8 +180,9 @@ def _initial_normals(depth: Tensor, conf_d: Tensor, image: Tensor, K: Tensor, of
     if backend == "numba":  # same fit in the fused kernel; its compact affinity is reused by the level
         from idnrefine.solver import fast
 
-        n, support, aff = fast.normals_from_depth_numba(depth, conf_d, image, K, offsets, sigma_spatial, sigma_color)
-        return n, conf_d * support, aff
+        n, support, compact = fast.normals_from_depth_numba(depth, conf_d, image, K, offsets, sigma_spatial,
+                                                            sigma_color)
+        return n, conf_d * support, compact
     aff = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
     n, support = normals_from_depth(depth, K, weight=conf_d, offsets=offsets, affinity=aff)
     return n, conf_d * support, aff
@@ -208,9 +210,9 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
     if K.shape != (b, 3, 3):
         raise ValueError(f"K must be ({b},3,3), got {tuple(K.shape)}")
     estimate = normal is None
-    depth, normal, conf_d, conf_n = _clean(depth, None if estimate else normal.to(dtype), conf_depth.to(dtype),
+    depth, normal, conf_d, conf_n = _clean(depth, None if normal is None else normal.to(dtype), conf_depth.to(dtype),
                                            None if conf_normal is None else conf_normal.to(dtype))
-    kw = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
+    kw: dict[str, Any] = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
               anchor=anchor, decay=decay, backend=backend)
 
     # level 0 is the input resolution; estimated normals are re-fitted on every level, where
@@ -227,6 +229,7 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
         aff = None
         if estimate:
             n, cn, aff = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color, backend)
+        assert n is not None and cn is not None  # estimated above, or given (then _clean set conf_n)
         pyramid.append((d, n, cd, cn, img, k, aff))
         hh, ww = d.shape[-2:]
         if levels is not None:
@@ -241,7 +244,7 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
         d, n, cd, cn, img, k = down(d, n, cd, cn, img, k)
     n_levels = len(pyramid)
 
-    prior = None
+    prior: tuple | None = None
     for lvl in reversed(range(n_levels)):
         d, n, cd, cn, img, k, aff = pyramid[lvl]
         if prior is not None:
@@ -249,6 +252,7 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
         d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, affinity=aff, **kw)
         prior = (d, n, cd, cn, img, k)
 
+    assert prior is not None  # the pyramid has at least one level
     d, n, cd, cn, _, _ = prior
     filled = d > 0
     return SolveResult(depth=torch.where(filled, d, torch.zeros_like(d)), normal=n,
@@ -293,7 +297,7 @@ def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: 
     Returns:
         :class:`SolveResult`; numpy arrays ``(H, W)``, ``(H, W, 3)`` for numpy input.
     """
-    kw = dict(iterations=iterations, offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial,
+    kw: dict[str, Any] = dict(iterations=iterations, offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial,
               sigma_color=sigma_color, levels=levels, anchor=anchor, decay=decay,
               prior_weight=prior_weight, reach=reach, backend=backend)
     if isinstance(depth, torch.Tensor):
@@ -302,7 +306,8 @@ def solve(depth, normal, image, K, conf_depth, conf_normal=None, *, iterations: 
     return numpy_result(res)
 
 
-def batch_of_one(depth, normal, image, K, conf_depth, conf_normal, device) -> tuple[Tensor | None, ...]:
+def batch_of_one(depth, normal, image, K, conf_depth, conf_normal, device
+                 ) -> tuple[Tensor, Tensor | None, Tensor, Tensor, Tensor, Tensor | None]:
     """numpy inputs of :func:`solve` as torch batches of one, float64 if ``depth`` is, else float32."""
     dev = torch.device(device)
     dtype = torch.float64 if np.asarray(depth).dtype == np.float64 else torch.float32

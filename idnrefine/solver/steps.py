@@ -6,16 +6,16 @@ Both loop over the 16 checkerboard neighbours and accumulate sums, so memory sta
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
 from idnrefine.geometry import (
-    norm3,
     neighbour_offsets,
+    norm3,
     normal_to_slopes,
-    plane_fit_sums,
     plane_fit_quality,
+    plane_fit_sums,
     ray_step,
     shift,
     solve_slopes,

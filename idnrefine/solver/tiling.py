@@ -23,13 +23,22 @@ measures a 6000x4000 view under a 3.5 GB cap).
 from __future__ import annotations
 
 import math
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import torch
 
 from idnrefine.solver.pyramid import downsample, want_coarser
-from idnrefine.solver.solve import (SolveResult, _clean, _initial_normals, _solve_level, batch_of_one, numpy_result,
-                                    resolve_backend, take_prior)
+from idnrefine.solver.solve import (
+    SolveResult,
+    _clean,
+    _initial_normals,
+    _solve_level,
+    batch_of_one,
+    numpy_result,
+    resolve_backend,
+    take_prior,
+)
 
 Tensor = torch.Tensor
 
@@ -145,10 +154,10 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
     depth, normal, conf_d, conf_n = _clean(depth.to(dtype), None if estimate else normal.to(dtype),
                                            conf_depth.to(dtype), None if conf_normal is None else conf_normal.to(dtype))
     o = max(int(x) for x in offsets)
-    kw = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
+    kw: dict[str, Any] = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
               anchor=anchor, decay=decay, backend=backend)
 
-    pyramid = []
+    pyramid: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor] | None] = []
     d, n, cd, cn, img, k = depth, normal, conf_d, conf_n, image, K
     del depth, normal, conf_d, conf_n
     while True:
@@ -160,6 +169,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
             else:
                 n, cn = _estimate_normals_tiled(d, cd, img, k, offsets, sigma_spatial, sigma_color, core, o + 2,
                                                  backend)
+        assert n is not None and cn is not None  # estimated above, or given (then _clean set conf_n)
         pyramid.append((d, n, cd, cn, img, k))
         if levels is not None:
             more = len(pyramid) < max(1, int(levels)) and max(hh, ww) > 1
@@ -177,10 +187,13 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
             d, n, cd, cn, img, k = _downsample_strips(d, n, cd, cn, img, k)
 
     hal = halo(iterations, offsets, False) + 2
-    prior = None
+    prior: tuple | None = None
     for lvl in reversed(range(len(pyramid))):
-        d, n, cd, cn, img, k = pyramid[lvl]
+        level = pyramid[lvl]
+        assert level is not None
+        d, n, cd, cn, img, k = level
         pyramid[lvl] = None  # the level's inputs go once its result exists
+        del level
         hh, ww = d.shape[-2:]
         core = tile_size(tile_px, hal, hh, ww) if tile is None else (tile if max(hh, ww) > tile else None)
         if core is None:
@@ -189,7 +202,8 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
             # the affinity is recomputed inside the level: the same values solve_torch passes
             d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, **kw)
         else:
-            out_d, out_n, out_cd, out_cn = torch.empty_like(d), torch.empty_like(n), torch.empty_like(cd), torch.empty_like(cn)
+            out_d, out_n = torch.empty_like(d), torch.empty_like(n)
+            out_cd, out_cn = torch.empty_like(cd), torch.empty_like(cn)
             for y0, y1, x0, x1 in _tiles(hh, ww, core):
                 a0, a1, b0, b1 = max(0, y0 - hal), min(hh, y1 + hal), max(0, x0 - hal), min(ww, x1 + hal)
                 a0, b0 = a0 - a0 % 2, b0 - b0 % 2  # even origins: the coarse crop then aligns
@@ -210,6 +224,7 @@ def solve_tiled(depth, normal, image, K, conf_depth, conf_normal=None, *, iterat
             d, n, cd, cn = out_d, out_n, out_cd, out_cn
         prior = (d, n, cd, cn, img, k)
 
+    assert prior is not None  # the pyramid has at least one level
     d, n, cd, cn, _, _ = prior
     filled = d > 0
     res = SolveResult(depth=torch.where(filled, d, torch.zeros_like(d)), normal=n,
