@@ -379,11 +379,6 @@ def normals_from_depth(depth: Tensor, K: Tensor, weight: Tensor | None = None,
     return n, support.clamp(0, 1)
 
 
-def depth_to_world_points(depth: Tensor, K: Tensor, cam_from_world: Tensor) -> Tensor:
-    """World points of a depth map: ``(B,1,H,W), (B,3,3), (B,4,4) -> (B,3,H,W)``."""
-    return transform_points(torch.linalg.inv(cam_from_world), unproject(depth, K))
-
-
 def face_camera(normal: Tensor, K: Tensor) -> Tensor:
     """Flip normals that point away from the camera (``n . r > 0``): ``(B,3,H,W), (B,3,3) -> (B,3,H,W)``.
 
