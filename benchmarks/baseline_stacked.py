@@ -8,13 +8,22 @@ maths as ``solve._solve_level`` (``tests/test_fast_level.py`` checks it); it is 
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 
-from idnrefine.geometry import SLOPE_LIMIT, focal, neighbour_offsets, norm3, normal_to_slopes, plane_fit_quality
+from idnrefine.geometry import (
+    SLOPE_LIMIT,
+    focal,
+    neighbour_offsets,
+    norm3,
+    normal_to_slopes,
+    plane_fit_quality,
+    ray_step,
+    shift,
+    solve_slopes,
+)
 from idnrefine.geometry import rays as make_rays
-from idnrefine.geometry import ray_step, shift, solve_slopes
 from idnrefine.solver.affinity import bilateral_affinity
 from idnrefine.solver.solve import _evolve
 from idnrefine.solver.steps import MAX_DEPTH_RATIO, PLANE_EPS

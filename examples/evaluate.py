@@ -25,7 +25,7 @@ def main(workspace: Path, ground_truth: Path, out: Path) -> dict:
     gt = read_posed(ground_truth)
     rows = {
         "input": evaluate_scenes(read_colmap(workspace, input="dense"), gt)["mean"],  # its valid pixels only
-        "refined": evaluate_scenes(read_output_workspace(out), gt)["mean"],           # every pixel
+        "refined": evaluate_scenes(read_output_workspace(out), gt)["mean"],  # every pixel
     }
     print(format_table(rows))
     return rows

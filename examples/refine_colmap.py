@@ -20,13 +20,15 @@ from idnrefine.pipeline import run_colmap
 def main(workspace: Path, out: Path) -> dict:
     # every option has one documented default (idnrefine/options.py); change only what you need
     options = RunOptions(
-        device="cpu",                      # "auto" picks CUDA when torch sees one
-        formats=("png", "npy"),            # extra copies beside the COLMAP .bin maps
+        device="cpu",  # "auto" picks CUDA when torch sees one
+        formats=("png", "npy"),  # extra copies beside the COLMAP .bin maps
         solver=dataclasses.replace(RUN_SOLVER, iterations=10),
     )
     summary = run_colmap(workspace, out, options, input="dense")
-    print(f"refined {len(summary['refined'])} views, coverage "
-          f"{summary['coverage_before']:.1%} -> {summary['coverage_after']:.1%}; maps in {out / 'stereo'}")
+    print(
+        f"refined {len(summary['refined'])} views, coverage "
+        f"{summary['coverage_before']:.1%} -> {summary['coverage_after']:.1%}; maps in {out / 'stereo'}"
+    )
     return summary
 
 

@@ -35,8 +35,10 @@ def main() -> float:
     hole = depth == 0
     err = np.abs(res.depth - truth) / truth
     angle = np.degrees(np.arccos(np.clip(res.normal @ n, -1, 1)))
-    print(f"hole filled: Abs Rel {err[hole].mean():.4f} (input noise 1 %); "
-          f"median normal error {np.median(angle):.2f} deg; levels {res.levels}")
+    print(
+        f"hole filled: Abs Rel {err[hole].mean():.4f} (input noise 1 %); "
+        f"median normal error {np.median(angle):.2f} deg; levels {res.levels}"
+    )
     return float(err[hole].mean())
 
 

@@ -9,7 +9,8 @@ from __future__ import annotations
 import dataclasses
 import sys
 import traceback
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import click
 
@@ -45,6 +46,7 @@ def main(ctx: click.Context, debug: bool) -> None:
 
 
 # ---------------------------------------------------------------- colmap / fuse / eval / demo (pipeline owner)
+
 
 def _passive_omp() -> None:
     """Let idle OpenMP threads sleep instead of spin. Must run before torch is imported.
@@ -113,65 +115,142 @@ def _compose(*decorators: Callable) -> Callable:
     return apply
 
 
-device_option = click.option("--device", type=click.Choice(list(DEVICES)), default=_RUN.device, show_default=True,
-                             help="auto: CUDA when torch sees one, else CPU.")
+device_option = click.option(
+    "--device",
+    type=click.Choice(list(DEVICES)),
+    default=_RUN.device,
+    show_default=True,
+    help="auto: CUDA when torch sees one, else CPU.",
+)
 
 #: the options of the per-view runner, shared by ``colmap`` and ``mvs`` (same names, defaults, meanings)
 run_options = _compose(
     click.option("-o", "--output", "out", required=True, type=click.Path(path_type=str), help="Output workspace."),
     device_option,
-    click.option("--iterations", type=int, default=_RUN.solver.iterations, show_default=True,
-                 help="Solver iterations per pyramid level."),
-    click.option("--max-image-size", type=int, default=_RUN.max_image_size,
-                 help="Work at most this long side; results are written at the input's size."),
-    click.option("--images", "--targets", "images", multiple=True,
-                 help="Only these target views: name, stem or index (repeatable)."),
-    click.option("--every", type=int, default=_RUN.every, show_default=True,
-                 help="Every N-th view is a target (without --images)."),
-    click.option("--num-source-views", type=int, default=_RUN.num_source_views, show_default=True,
-                 help="Views each target's depth is checked against (geometric consistency)."),
-    click.option("--formats", default=",".join(_RUN.formats), show_default=True,
-                 help="Map copies in maps/ besides COLMAP .bin: any of " + ",".join(MAP_FORMATS) + "."),
+    click.option(
+        "--iterations",
+        type=int,
+        default=_RUN.solver.iterations,
+        show_default=True,
+        help="Solver iterations per pyramid level.",
+    ),
+    click.option(
+        "--max-image-size",
+        type=int,
+        default=_RUN.max_image_size,
+        help="Work at most this long side; results are written at the input's size.",
+    ),
+    click.option(
+        "--images",
+        "--targets",
+        "images",
+        multiple=True,
+        help="Only these target views: name, stem or index (repeatable).",
+    ),
+    click.option(
+        "--every",
+        type=int,
+        default=_RUN.every,
+        show_default=True,
+        help="Every N-th view is a target (without --images).",
+    ),
+    click.option(
+        "--num-source-views",
+        type=int,
+        default=_RUN.num_source_views,
+        show_default=True,
+        help="Views each target's depth is checked against (geometric consistency).",
+    ),
+    click.option(
+        "--formats",
+        default=",".join(_RUN.formats),
+        show_default=True,
+        help="Map copies in maps/ besides COLMAP .bin: any of " + ",".join(MAP_FORMATS) + ".",
+    ),
     click.option("--overwrite", is_flag=True, help="Redo views already done (default: resume)."),
-    click.option("--workers", type=int, default=_RUN.workers, show_default=True,
-                 help="Views computed in parallel (local processes)."),
-    click.option("--scheduler", default=_RUN.scheduler, metavar="tcp://HOST:PORT",
-                 help="Run the views on this Dask distributed scheduler (retried on worker failure)."),
-    click.option("--max-memory", default=None, metavar="BYTES|auto",
-                 help="Solver memory per worker, e.g. 4G; larger views are solved in tiles. "
-                      "auto: the available memory shared by the workers."),
+    click.option(
+        "--workers",
+        type=int,
+        default=_RUN.workers,
+        show_default=True,
+        help="Views computed in parallel (local processes).",
+    ),
+    click.option(
+        "--scheduler",
+        default=_RUN.scheduler,
+        metavar="tcp://HOST:PORT",
+        help="Run the views on this Dask distributed scheduler (retried on worker failure).",
+    ),
+    click.option(
+        "--max-memory",
+        default=None,
+        metavar="BYTES|auto",
+        help="Solver memory per worker, e.g. 4G; larger views are solved in tiles. "
+        "auto: the available memory shared by the workers.",
+    ),
 )
 
 
-def _run_options(device: str, iterations: int, max_image_size: int | None, images: tuple[str, ...], every: int,
-                 num_source_views: int, formats: str, overwrite: bool, workers: int, scheduler: str | None,
-                 max_memory: str | None) -> RunOptions:
+def _run_options(
+    device: str,
+    iterations: int,
+    max_image_size: int | None,
+    images: tuple[str, ...],
+    every: int,
+    num_source_views: int,
+    formats: str,
+    overwrite: bool,
+    workers: int,
+    scheduler: str | None,
+    max_memory: str | None,
+) -> RunOptions:
     if workers < 1:  # before --max-memory auto divides by it
         raise IdnError(f"--workers must be at least 1, got {workers}")
-    return RunOptions(device=device, max_image_size=max_image_size, images=tuple(images) or None, every=every,
-                      num_source_views=num_source_views, formats=_formats(formats), overwrite=overwrite,
-                      workers=workers, scheduler=scheduler, max_memory=_memory(max_memory, workers),
-                      solver=dataclasses.replace(_RUN.solver, iterations=iterations)).check()
+    return RunOptions(
+        device=device,
+        max_image_size=max_image_size,
+        images=tuple(images) or None,
+        every=every,
+        num_source_views=num_source_views,
+        formats=_formats(formats),
+        overwrite=overwrite,
+        workers=workers,
+        scheduler=scheduler,
+        max_memory=_memory(max_memory, workers),
+        solver=dataclasses.replace(_RUN.solver, iterations=iterations),
+    ).check()
 
 
 def _run_summary(s: dict, out: str) -> None:
-    click.echo(f"{len(s['targets'])} views ({len(s['refined'])} refined, {len(s['already_done'])} already done)"
-               + (f" with {s['predictor']}" if s.get("predictor") else "") + f" -> {out}")
+    click.echo(
+        f"{len(s['targets'])} views ({len(s['refined'])} refined, {len(s['already_done'])} already done)"
+        + (f" with {s['predictor']}" if s.get("predictor") else "")
+        + f" -> {out}"
+    )
     if s.get("coverage_before") is not None:
         per_view = s.get("seconds_per_view")
         predict = s.get("seconds_predict_per_view")
         timing = (f", {predict:.1f} s/view prediction" if predict else "") + (
-            f", {per_view:.2f} s/view refinement" if per_view else "")
-        click.echo(f"coverage {100 * s['coverage_before']:.1f}% -> {100 * s['coverage_after']:.1f}%, "
-                   f"mean confidence {s['mean_confidence']:.3f}{timing} (input {s['input']['kind']}, "
-                   f"device {s['device']})")
+            f", {per_view:.2f} s/view refinement" if per_view else ""
+        )
+        click.echo(
+            f"coverage {100 * s['coverage_before']:.1f}% -> {100 * s['coverage_after']:.1f}%, "
+            f"mean confidence {s['mean_confidence']:.3f}{timing} (input {s['input']['kind']}, "
+            f"device {s['device']})"
+        )
     click.echo(f"summary: {out}/summary.json, previews: {out}/previews/")
 
 
 @main.command("colmap")
 @click.argument("workspace", type=click.Path(path_type=str))
-@click.option("--input", "input_", type=click.Choice(list(COLMAP_INPUTS)), default="auto", show_default=True,
-              help="COLMAP dense maps, the SfM points, or dense where every image has a map.")
+@click.option(
+    "--input",
+    "input_",
+    type=click.Choice(list(COLMAP_INPUTS)),
+    default="auto",
+    show_default=True,
+    help="COLMAP dense maps, the SfM points, or dense where every image has a map.",
+)
 @run_options
 def colmap_cmd(workspace: str, out: str, input_: str, **run: Any) -> None:
     """Refine the depth and normal maps of a COLMAP workspace."""
@@ -205,13 +284,26 @@ def fuse_cmd(workspace, mesh, points, voxel_size, trunc_voxels, max_depth, min_c
 
     bar, progress = _progress_bar()
     try:
-        s = fuse_workspace(workspace, mesh, points_path=points, voxel_size=voxel_size, trunc_voxels=trunc_voxels,
-                           max_depth=max_depth, min_confidence=min_confidence, device=device, progress=progress)
+        s = fuse_workspace(
+            workspace,
+            mesh,
+            points_path=points,
+            voxel_size=voxel_size,
+            trunc_voxels=trunc_voxels,
+            max_depth=max_depth,
+            min_confidence=min_confidence,
+            device=device,
+            progress=progress,
+        )
     finally:
         bar.close()
     lo, hi = s["bounds"]["min"], s["bounds"]["max"]
     click.echo(f"mesh {mesh}: {s['vertices']} vertices, {s['triangles']} triangles, voxel {s['voxel_size']:.4g}")
-    click.echo("bounds " + " ".join(f"[{a:.3g}, {b:.3g}]" for a, b in zip(lo, hi)) + f"; summary {Path(mesh).with_suffix('.json')}")
+    click.echo(
+        "bounds "
+        + " ".join(f"[{a:.3g}, {b:.3g}]" for a, b in zip(lo, hi))
+        + f"; summary {Path(mesh).with_suffix('.json')}"
+    )
 
 
 @main.command("eval")
@@ -245,38 +337,76 @@ def demo_cmd(out, seed, device):
         bar.close()
     click.echo(format_table(s["eval"]))
     r = s["refine"]
-    click.echo(f"coverage {100 * r['coverage_before']:.1f}% -> {100 * r['coverage_after']:.1f}%, "
-               f"{r['seconds_per_view']:.2f} s/view; mesh {s['fusion']['vertices']} vertices")
+    click.echo(
+        f"coverage {100 * r['coverage_before']:.1f}% -> {100 * r['coverage_after']:.1f}%, "
+        f"{r['seconds_per_view']:.2f} s/view; mesh {s['fusion']['vertices']} vertices"
+    )
     click.echo(f"input: {s['workspace']}  ground truth: {s['ground_truth']}")
     click.echo(f"refined: {s['refined']}  previews: {s['previews']}  mesh: {s['mesh']}  ({s['seconds']:.1f} s)")
 
 
 # ---------------------------------------------------------------- mvs / train (mvs owner)
 
+
 @main.command("mvs")
 @click.argument("input_path", metavar="INPUT", type=click.Path(path_type=str))
-@click.option("--predictor", type=click.Choice(list(PREDICTORS)), default=_MVS.predictor, show_default=True,
-              help="auto: the shipped network if any, else the plane sweep.")
+@click.option(
+    "--predictor",
+    type=click.Choice(list(PREDICTORS)),
+    default=_MVS.predictor,
+    show_default=True,
+    help="auto: the shipped network if any, else the plane sweep.",
+)
 @click.option("--weights", default=_MVS.weights, help="Network checkpoint (implies the network predictor).")
-@click.option("--matching-views", type=int, default=_MVS.matching_views, show_default=True,
-              help="Source images each target is matched against.")
-@click.option("--depth-range", nargs=2, type=float, default=_MVS.depth_range, metavar="MIN MAX",
-              help="Depth range to sweep [default: per view from sparse points, else triangulated "
-                   "from the poses, else 2-100x the baseline].")
-@click.option("--layout", type=click.Choice(list(LAYOUTS)), default=_MVS.layout, show_default=True,
-              help="Input layout (auto-detected).")
+@click.option(
+    "--matching-views",
+    type=int,
+    default=_MVS.matching_views,
+    show_default=True,
+    help="Source images each target is matched against.",
+)
+@click.option(
+    "--depth-range",
+    nargs=2,
+    type=float,
+    default=_MVS.depth_range,
+    metavar="MIN MAX",
+    help="Depth range to sweep [default: per view from sparse points, else triangulated "
+    "from the poses, else 2-100x the baseline].",
+)
+@click.option(
+    "--layout",
+    type=click.Choice(list(LAYOUTS)),
+    default=_MVS.layout,
+    show_default=True,
+    help="Input layout (auto-detected).",
+)
 @click.option("--frames", "frames", multiple=True, help="Read only these frames of a posed folder (repeatable).")
 @run_options
-def mvs_cmd(input_path: str, out: str, predictor: str, weights: str | None, matching_views: int,
-            depth_range: tuple[float, float] | None, layout: str, frames: tuple[str, ...], **run: Any) -> None:
+def mvs_cmd(
+    input_path: str,
+    out: str,
+    predictor: str,
+    weights: str | None,
+    matching_views: int,
+    depth_range: tuple[float, float] | None,
+    layout: str,
+    frames: tuple[str, ...],
+    **run: Any,
+) -> None:
     """Dense depth, normals and confidence from posed images (no COLMAP dense, no CUDA needed)."""
     _passive_omp()
     from idnrefine.pipeline import run_mvs
 
     options = _run_options(**run)
-    mvs = MvsOptions(predictor=predictor, weights=weights, matching_views=matching_views,
-                     depth_range=tuple(depth_range) if depth_range else None, layout=layout,
-                     frames=tuple(frames) or None).check()
+    mvs = MvsOptions(
+        predictor=predictor,
+        weights=weights,
+        matching_views=matching_views,
+        depth_range=(depth_range[0], depth_range[1]) if depth_range else None,
+        layout=layout,
+        frames=tuple(frames) or None,
+    ).check()
     bar, progress = _progress_bar()
     try:
         s = run_mvs(input_path, out, options, mvs, progress=progress)
@@ -298,8 +428,9 @@ def train_cmd(config):
             click.echo(f"step {rec['step']} (stage {rec['stage']}, {rec['seconds']:.0f} s): {parts}", err=True)
 
     r = train(config, log=log)
-    click.echo(f"{r['steps']} steps{' (time limit reached)' if r['stopped_early'] else ''}; "
-               f"checkpoint: {r['checkpoint']}")
+    click.echo(
+        f"{r['steps']} steps{' (time limit reached)' if r['stopped_early'] else ''}; checkpoint: {r['checkpoint']}"
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -14,7 +14,8 @@ All functions are pure torch, batched, differentiable, and run on any device and
 
 from __future__ import annotations
 
-from typing import NamedTuple, Sequence, TypeVar
+from collections.abc import Sequence
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 import torch
@@ -174,7 +175,7 @@ def scale_intrinsics(K: KT, sx: float, sy: float | None = None) -> KT:
     sy = sx if sy is None else sy
     S = [[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, 0.5 * sy - 0.5], [0.0, 0.0, 1.0]]
     if isinstance(K, np.ndarray):
-        return np.asarray(S, dtype=np.float64) @ K  # type: ignore[return-value]
+        return np.asarray(S, dtype=np.float64) @ K
     return torch.tensor(S, dtype=K.dtype, device=K.device) @ K
 
 
@@ -205,7 +206,7 @@ def shift(x: Tensor, dy: int, dx: int, fill: float = 0.0) -> Tensor:
     pad = (max(-dx, 0), max(dx, 0), max(-dy, 0), max(dy, 0))  # left, right, top, bottom
     xp = F.pad(x, pad, value=fill)
     top, left = max(dy, 0), max(dx, 0)
-    return xp[..., top:top + h, left:left + w]
+    return xp[..., top : top + h, left : left + w]
 
 
 def normal_to_slopes(normal: Tensor) -> tuple[Tensor, Tensor]:
@@ -236,8 +237,16 @@ def slopes_to_normal(a: Tensor, b: Tensor) -> Tensor:
     return n / torch.sqrt(a * a + b * b + 1.0)
 
 
-def solve_slopes(a11: Tensor, a12: Tensor, a22: Tensor, b1: Tensor, b2: Tensor,
-                 fallback: Tensor, rel_eps: float = 1e-6, ray: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def solve_slopes(
+    a11: Tensor,
+    a12: Tensor,
+    a22: Tensor,
+    b1: Tensor,
+    b2: Tensor,
+    fallback: Tensor,
+    rel_eps: float = 1e-6,
+    ray: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
     """Solve the 2x2 normal equations of the local plane fit; where singular keep ``fallback``.
 
     Args:
@@ -268,8 +277,9 @@ def solve_slopes(a11: Tensor, a12: Tensor, a22: Tensor, b1: Tensor, b2: Tensor,
 FIT_SPREAD = 1.0
 
 
-def plane_fit_quality(normal: Tensor, s11: Tensor, s12: Tensor, s22: Tensor, t1: Tensor, t2: Tensor,
-                      szz: Tensor) -> Tensor:
+def plane_fit_quality(
+    normal: Tensor, s11: Tensor, s12: Tensor, s22: Tensor, t1: Tensor, t2: Tensor, szz: Tensor
+) -> Tensor:
     """How planar the neighbourhood is around the fitted plane, in [0, 1].
 
     With the weighted sums ``s11 = Σ w Δp²``, ``s12 = Σ w Δp Δq``, ``s22 = Σ w Δq²``,
@@ -311,8 +321,9 @@ class PlaneSums(NamedTuple):
     total: Tensor
 
 
-def plane_fit_sums(depth: Tensor, ray: Tensor, K: Tensor, weight: Tensor, offsets: Sequence[int],
-                   affinity: Tensor | None = None) -> PlaneSums:
+def plane_fit_sums(
+    depth: Tensor, ray: Tensor, K: Tensor, weight: Tensor, offsets: Sequence[int], affinity: Tensor | None = None
+) -> PlaneSums:
     """The sums behind the N-step's plane fit (docs/solver.md), over the checkerboard.
 
     Offsets are measured in units of the pixel footprint at ``i`` (``Δ · f / d_i``), so the fit
@@ -332,7 +343,7 @@ def plane_fit_sums(depth: Tensor, ray: Tensor, K: Tensor, weight: Tensor, offset
     s11, s12, s22, t1, t2, szz, sw, total = (zero,) * 8
     ones = torch.ones_like(depth)
     for k, (dy, dx) in enumerate(neighbour_offsets(offsets)):
-        aff = shift(ones, dy, dx) if affinity is None else affinity[:, k:k + 1]
+        aff = shift(ones, dy, dx) if affinity is None else affinity[:, k : k + 1]
         w = shift(weight, dy, dx) * aff
         D = (shift(P, dy, dx) - P) * scale
         dp, dq, dz = D[:, 0:1], D[:, 1:2], D[:, 2:3]
@@ -347,9 +358,13 @@ def plane_fit_sums(depth: Tensor, ray: Tensor, K: Tensor, weight: Tensor, offset
     return PlaneSums(s11, s12, s22, t1, t2, szz, sw, total)
 
 
-def normals_from_depth(depth: Tensor, K: Tensor, weight: Tensor | None = None,
-                       offsets: Sequence[int] = (1, 2, 3), affinity: Tensor | None = None
-                       ) -> tuple[Tensor, Tensor]:
+def normals_from_depth(
+    depth: Tensor,
+    K: Tensor,
+    weight: Tensor | None = None,
+    offsets: Sequence[int] = (1, 2, 3),
+    affinity: Tensor | None = None,
+) -> tuple[Tensor, Tensor]:
     """Normals by weighted local plane fitting on valid neighbours.
 
     This is the N-step of ``docs/solver.md`` without the data term (:func:`plane_fit_sums`).
@@ -391,6 +406,7 @@ def face_camera(normal: Tensor, K: Tensor) -> Tensor:
 
 # ------------------------------------------------------------------ numpy: sparse points and poses
 
+
 def world_to_camera(points: np.ndarray, cam_from_world: np.ndarray) -> np.ndarray:
     """World points into a camera: ``(N, 3), (4, 4) -> (N, 3)`` float64 (numpy)."""
     T = np.asarray(cam_from_world, np.float64)
@@ -403,8 +419,9 @@ def camera_to_world(points: np.ndarray, cam_from_world: np.ndarray) -> np.ndarra
     return (np.asarray(points, np.float64) - T[:3, 3]) @ T[:3, :3]
 
 
-def project_world(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray,
-                  eps: float = 1e-9) -> tuple[np.ndarray, np.ndarray]:
+def project_world(
+    points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray, eps: float = 1e-9
+) -> tuple[np.ndarray, np.ndarray]:
     """World points to pixels: ``(N, 3) -> uv (N, 2), z (N,)`` float64 (numpy).
 
     ``uv`` has pixel centres at integers and is NaN for points with ``z <= eps`` (behind the camera).

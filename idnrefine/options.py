@@ -88,6 +88,7 @@ def as_dict(options: Any) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------------------- solver
 
+
 @dataclass(frozen=True)
 class SolverOptions:
     """The depth-normal solver (``docs/solver.md``; the module doc of ``idnrefine.solver.solve``).
@@ -145,6 +146,7 @@ RUN_SOLVER = SolverOptions(anchor="initial")
 
 
 # ---------------------------------------------------------------------------------- consistency
+
 
 @dataclass(frozen=True)
 class ConsistencyOptions:
@@ -204,6 +206,7 @@ MVS_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, unobserved=0.0, min_confiden
 
 
 # ------------------------------------------------------------------------------------ the runner
+
 
 @dataclass(frozen=True)
 class RunOptions:
@@ -295,6 +298,7 @@ class MvsOptions:
 
 
 # -------------------------------------------------------------------------------------- training
+
 
 @dataclass(frozen=True)
 class TrainData:

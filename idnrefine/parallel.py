@@ -16,7 +16,8 @@ thread counts (and ``OMP_WAIT_POLICY``) before those load.
 from __future__ import annotations
 
 import os
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 OnDone = Callable[[str, dict], None]
 JobFn = Callable[[Any, int], dict]
@@ -55,8 +56,9 @@ def apply_threads(threads: int) -> None:
     _THREADS = threads
 
 
-def run_local(jobs: Sequence[Any], workers: int, fn: JobFn, *, on_done: OnDone | None = None,
-              threads: int | None = None) -> dict[str, dict]:
+def run_local(
+    jobs: Sequence[Any], workers: int, fn: JobFn, *, on_done: OnDone | None = None, threads: int | None = None
+) -> dict[str, dict]:
     """Views in ``workers`` processes on this machine (``forkserver`` where available, else spawn).
 
     Args:
@@ -77,8 +79,9 @@ def run_local(jobs: Sequence[Any], workers: int, fn: JobFn, *, on_done: OnDone |
     threads = threads or worker_threads(workers)
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     out: dict[str, dict] = {}
-    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context(method), initializer=init_worker,
-                             initargs=(threads,)) as pool:
+    with ProcessPoolExecutor(
+        max_workers=workers, mp_context=mp.get_context(method), initializer=init_worker, initargs=(threads,)
+    ) as pool:
         futures = {pool.submit(fn, job, threads): job for job in jobs}
         pending = set(futures)
         while pending:
@@ -96,8 +99,9 @@ def run_local(jobs: Sequence[Any], workers: int, fn: JobFn, *, on_done: OnDone |
     return out
 
 
-def run_dask(jobs: Sequence[Any], scheduler: Any, fn: JobFn, *, on_done: OnDone | None = None, retries: int = 2,
-             threads: int = 1) -> dict[str, dict]:
+def run_dask(
+    jobs: Sequence[Any], scheduler: Any, fn: JobFn, *, on_done: OnDone | None = None, retries: int = 2, threads: int = 1
+) -> dict[str, dict]:
     """Views on a Dask distributed cluster.
 
     Args:

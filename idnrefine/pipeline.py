@@ -24,9 +24,10 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -49,6 +50,7 @@ def _noop(stage: str, done: int, total: int) -> None:
 
 
 # ------------------------------------------------------------------------------------- inputs
+
 
 @dataclass(frozen=True)
 class RunInput:
@@ -85,7 +87,7 @@ def select_targets(scene: Scene, images: Sequence[str | int] | None, every: int)
     """The target views: ``images`` by name, stem or index, else every ``every``-th view."""
     views = scene.views
     if not images:
-        return views[::max(1, int(every))]
+        return views[:: max(1, int(every))]
     by_name = {v.name: v for v in views}
     by_stem: dict[str, View] = {}
     for v in views:
@@ -93,14 +95,14 @@ def select_targets(scene: Scene, images: Sequence[str | int] | None, every: int)
     out, seen = [], set()
     for t in images:
         key = str(t)
-        v = by_name.get(key) or by_stem.get(key)
-        if v is None and key.isdigit() and int(key) < len(views):
-            v = views[int(key)]
-        if v is None:
+        hit: View | None = by_name.get(key) or by_stem.get(key)
+        if hit is None and key.isdigit() and int(key) < len(views):
+            hit = views[int(key)]
+        if hit is None:
             raise IdnError(f"--images: view {key!r} is not in the input", scene.root)
-        if v.name not in seen:
-            seen.add(v.name)
-            out.append(v)
+        if hit.name not in seen:
+            seen.add(hit.name)
+            out.append(hit)
     return out
 
 
@@ -119,12 +121,13 @@ def png_depth_scale(depths: Sequence[np.ndarray | None]) -> float:
     limit = 65535.0 / max(top, 1e-9)
     for e in range(3, -9, -1):
         for m in (1.0, 0.5, 0.2):
-            if m * 10.0 ** e <= limit:
-                return m * 10.0 ** e
+            if m * 10.0**e <= limit:
+                return m * 10.0**e
     return 1e-9
 
 
 # --------------------------------------------------------------------------------------- jobs
+
 
 @dataclass(frozen=True)
 class PredictJob:
@@ -184,8 +187,13 @@ def predict_job(job: PredictJob, scene: Scene | None = None, predictor: Any = No
     dev = resolve_device(job.options.device)
     predictor = predictor or load_predictor(job.mvs, device=dev)
     size = job.options.max_image_size
-    pred = predict_view(_working(scene, job.name, size), [_working(scene, s, size) for s in job.sources], predictor,
-                        job.depth_range, device=dev)
+    pred = predict_view(
+        _working(scene, job.name, size),
+        [_working(scene, s, size) for s in job.sources],
+        predictor,
+        job.depth_range,
+        device=dev,
+    )
     OutputWorkspace(job.out).save_prediction(job.name, pred)
     return {"seconds_predict": round(time.perf_counter() - t0, 4)}
 
@@ -194,13 +202,16 @@ def _predicted(view: View, pred: dict[str, np.ndarray] | None, out: str) -> View
     from idnrefine.mvs.stage import prediction_view
 
     if pred is None:
-        raise IdnError(f"view {view.name}: its mvs prediction is missing from the output workspace "
-                       "(rerun to predict it)", Path(out) / "mvs")
+        raise IdnError(
+            f"view {view.name}: its mvs prediction is missing from the output workspace (rerun to predict it)",
+            Path(out) / "mvs",
+        )
     return prediction_view(view, pred)
 
 
-def compute_view(job: ViewJob, scene: Scene | None = None,
-                 predictions: dict[str, dict[str, np.ndarray]] | None = None) -> tuple[dict, Callable[[], None]]:
+def compute_view(
+    job: ViewJob, scene: Scene | None = None, predictions: dict[str, dict[str, np.ndarray]] | None = None
+) -> tuple[dict, Callable[[], None]]:
     """Refine one target: its stats and a callable that writes it (atomically, the preview last).
 
     The serial runner writes one view in a background thread while it refines the next (the PNG
@@ -228,21 +239,27 @@ def compute_view(job: ViewJob, scene: Scene | None = None,
         sources = [_predicted(s, pred(s.name), job.out) for s in sources]
         d0 = np.asarray(target.depth)
         input_depth = cv2.resize(d0, (full.width, full.height), interpolation=cv2.INTER_NEAREST)
-    res: RefineResult = refine_view(target, sources, consistency=job.consistency, solver=o.solver, device=o.device,
-                                    max_memory_bytes=o.max_memory)
+    res: RefineResult = refine_view(
+        target, sources, consistency=job.consistency, solver=o.solver, device=o.device, max_memory_bytes=o.max_memory
+    )
     up = upscale_result(res, target, full)
     stats = dict(res.stats)
     valid_in = np.isfinite(input_depth) & (input_depth > 0) if input_depth is not None else np.zeros(1, bool)
-    stats.update(coverage_before=float(valid_in.mean()),
-                 coverage_after=float(np.mean(np.isfinite(up.depth) & (up.depth > 0))),
-                 mean_confidence=float(up.confidence.mean()),
-                 processed_size=[target.width, target.height], height=full.height, width=full.width,
-                 png_out_of_range=int(np.sum(up.depth > 65535.0 / job.depth_scale)))
+    stats.update(
+        coverage_before=float(valid_in.mean()),
+        coverage_after=float(np.mean(np.isfinite(up.depth) & (up.depth > 0))),
+        mean_confidence=float(up.confidence.mean()),
+        processed_size=[target.width, target.height],
+        height=full.height,
+        width=full.width,
+        png_out_of_range=int(np.sum(up.depth > 65535.0 / job.depth_scale)),
+    )
 
     def write() -> None:
         ow = OutputWorkspace(job.out, overwrite=o.overwrite, depth_scale=job.depth_scale)
-        ow.write_view(job.name, up.depth, up.normal, up.confidence, formats=o.formats, input_depth=input_depth,
-                      image=full.image)
+        ow.write_view(
+            job.name, up.depth, up.normal, up.confidence, formats=o.formats, input_depth=input_depth, image=full.image
+        )
 
     return stats, write
 
@@ -273,13 +290,21 @@ def _run_jobs(jobs: Sequence[Any], options: RunOptions, on_done: Callable[[str, 
 
 # ---------------------------------------------------------------------------------------- run
 
+
 def _mean(rows: Sequence[dict], key: str) -> float | None:
     vals = [r[key] for r in rows if isinstance(r.get(key), (int, float)) and math.isfinite(r[key])]
     return float(np.mean(vals)) if vals else None
 
 
-def run_views(src: RunInput, out: str | Path, options: RunOptions | None = None, mvs: MvsOptions | None = None, *,
-              progress: Progress | None = None, predictor: Any = None) -> dict:
+def run_views(
+    src: RunInput,
+    out: str | Path,
+    options: RunOptions | None = None,
+    mvs: MvsOptions | None = None,
+    *,
+    progress: Progress | None = None,
+    predictor: Any = None,
+) -> dict:
     """Refine the target views of ``src`` into the output workspace ``out`` (module doc).
 
     Args:
@@ -338,24 +363,35 @@ def run_views(src: RunInput, out: str | Path, options: RunOptions | None = None,
 
         work = dataclasses.replace(scene, views=[downscale_view(v, o.max_image_size) for v in scene.views])
         by_name = {v.name: v for v in work.views}
-        plan = plan_views(work, [by_name[n] for n in todo], matching_views=m.matching_views,
-                          consistency_views=o.num_source_views, depth_range=m.depth_range, progress=progress)
+        plan = plan_views(
+            work,
+            [by_name[n] for n in todo],
+            matching_views=m.matching_views,
+            consistency_views=o.num_source_views,
+            depth_range=m.depth_range,
+            progress=progress,
+        )
         sources = plan.consistency
         for n in todo:
-            per_view_extra[n] = {"matching_views": plan.sources[n], "consistency_views": plan.consistency[n],
-                                 **plan.ranges[n]}
+            per_view_extra[n] = {
+                "matching_views": plan.sources[n],
+                "consistency_views": plan.consistency[n],
+                **plan.ranges[n],
+            }
     else:
         from idnrefine.confidence.views import select_source_views
 
-        sources = select_source_views(scene, num=o.num_source_views, min_angle_deg=consistency.min_angle_deg,
-                                      names=todo)
+        sources = select_source_views(
+            scene, num=o.num_source_views, min_angle_deg=consistency.min_angle_deg, names=todo
+        )
     say("select", 1, 1)
 
     if is_mvs:
         assert m is not None
         need = [n for n in plan.sources if o.overwrite or ow.load_prediction(n) is None]
-        pjobs = [PredictJob(src, str(out), n, tuple(plan.sources[n]), tuple(plan.ranges[n]["range"]), o, m)
-                 for n in need]
+        pjobs = [
+            PredictJob(src, str(out), n, tuple(plan.sources[n]), tuple(plan.ranges[n]["range"]), o, m) for n in need
+        ]
         say("predict", 0, len(pjobs))
         if pjobs and predictor is None and (o.workers > 1 or o.scheduler is not None):  # each worker loads its own
             done_p: list[str] = []
@@ -384,8 +420,13 @@ def run_views(src: RunInput, out: str | Path, options: RunOptions | None = None,
     # the PNG scale: the workspace's own on resume, else from this run's input depths
     depth_scale = None if o.overwrite else ow.read_depth_scale()
     if depth_scale is None:
-        depth_scale = png_depth_scale([predictions[n]["depth"] if is_mvs else scene.view(n).depth
-                                       for n in targets if not is_mvs or n in predictions])
+        depth_scale = png_depth_scale(
+            [
+                predictions[n]["depth"] if is_mvs else scene.view(n).depth
+                for n in targets
+                if not is_mvs or n in predictions
+            ]
+        )
     ow.depth_scale = depth_scale
     ow.init_from_scene(scene if not is_mvs else dataclasses.replace(scene, views=[scene.view(n) for n in targets]))
 
@@ -426,15 +467,27 @@ def run_views(src: RunInput, out: str | Path, options: RunOptions | None = None,
 
     rows = list(per_view.values())
     summary = {
-        "command": src.command, "version": __version__,
-        "input": {"path": str(ws), "kind": "mvs" if is_mvs else scene.meta.get("input"),
-                  "map_type": scene.meta.get("map_type"), "layout": scene.meta.get("layout")},
-        "output": str(out), "device": str(dev), "predictor": predictor_name,
+        "command": src.command,
+        "version": __version__,
+        "input": {
+            "path": str(ws),
+            "kind": "mvs" if is_mvs else scene.meta.get("input"),
+            "map_type": scene.meta.get("map_type"),
+            "layout": scene.meta.get("layout"),
+        },
+        "output": str(out),
+        "device": str(dev),
+        "predictor": predictor_name,
         "options": {"run": as_dict(o), "mvs": None if m is None else as_dict(m), "consistency": as_dict(consistency)},
         "png_depth_scale": depth_scale,
-        "views": len(per_view), "targets": targets, "refined": refined, "already_done": skipped,
-        "coverage_before": _mean(rows, "coverage_before"), "coverage_after": _mean(rows, "coverage_after"),
-        "mean_confidence": _mean(rows, "mean_confidence"), "rejected": _mean(rows, "rejected"),
+        "views": len(per_view),
+        "targets": targets,
+        "refined": refined,
+        "already_done": skipped,
+        "coverage_before": _mean(rows, "coverage_before"),
+        "coverage_after": _mean(rows, "coverage_after"),
+        "mean_confidence": _mean(rows, "mean_confidence"),
+        "rejected": _mean(rows, "rejected"),
         "seconds_per_view": _mean([per_view[n] for n in refined], "seconds"),
         "seconds_predict_per_view": float(np.mean(seconds_predict)) if seconds_predict else None,
         "seconds": round(time.perf_counter() - t0, 3),
@@ -444,8 +497,14 @@ def run_views(src: RunInput, out: str | Path, options: RunOptions | None = None,
     return summary
 
 
-def run_colmap(workspace: str | Path, out: str | Path, options: RunOptions | None = None, *, input: str = "auto",
-               progress: Progress | None = None) -> dict:
+def run_colmap(
+    workspace: str | Path,
+    out: str | Path,
+    options: RunOptions | None = None,
+    *,
+    input: str = "auto",
+    progress: Progress | None = None,
+) -> dict:
     """``idnrefine colmap``: refine the depth and normal maps of a COLMAP workspace.
 
     Args:
@@ -465,8 +524,15 @@ def run_colmap(workspace: str | Path, out: str | Path, options: RunOptions | Non
     return run_views(RunInput("colmap", str(workspace), input=input), out, options, progress=progress)
 
 
-def run_mvs(input: str | Path, out: str | Path, options: RunOptions | None = None, mvs: MvsOptions | None = None, *,
-            progress: Progress | None = None, predictor: Any = None) -> dict:
+def run_mvs(
+    input: str | Path,
+    out: str | Path,
+    options: RunOptions | None = None,
+    mvs: MvsOptions | None = None,
+    *,
+    progress: Progress | None = None,
+    predictor: Any = None,
+) -> dict:
     """``idnrefine mvs``: dense depth, normals and confidence from posed images, refined by the solver.
 
     Args:

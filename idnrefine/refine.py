@@ -8,8 +8,8 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Sequence
 from functools import partial
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -42,13 +42,15 @@ def fill_nearest(depth: np.ndarray, normal: np.ndarray, conf: np.ndarray) -> tup
     return d.reshape(depth.shape), n.reshape(normal.shape), c.reshape(conf.shape)
 
 
-def _confidence(view: View, sources: Sequence[View], opt: ConsistencyOptions, dev: torch.device,
-                geometric: bool | None) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+def _confidence(
+    view: View, sources: Sequence[View], opt: ConsistencyOptions, dev: torch.device, geometric: bool | None
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """Hybrid depth / normal confidence and the depth it applies to (cut pixels dropped)."""
     judged = view if opt.judge_normals else dataclasses.replace(view, normal=None)
     srcs = sources if opt.judge_normals else [dataclasses.replace(s, normal=None) for s in sources]
-    conf = view_confidence(judged, srcs, device=dev, tau=opt.tau, rule=opt.rule, k=opt.k, unobserved=opt.unobserved,
-                           geometric=geometric)
+    conf = view_confidence(
+        judged, srcs, device=dev, tau=opt.tau, rule=opt.rule, k=opt.k, unobserved=opt.unobserved, geometric=geometric
+    )
     d = map_tensor(view.depth, dev)
     d = torch.where(geometry.valid_depth(d), d, torch.zeros_like(d))
     c_d, c_n = conf.depth, conf.normal
@@ -61,9 +63,16 @@ def _confidence(view: View, sources: Sequence[View], opt: ConsistencyOptions, de
     return c_d, c_n, d
 
 
-def refine_view(view: View, sources: Sequence[View], *, consistency: ConsistencyOptions | None = None,
-                solver: SolverOptions | None = None, device: str | torch.device = "cpu",
-                geometric: bool | None = None, max_memory_bytes: int | None = None) -> RefineResult:
+def refine_view(
+    view: View,
+    sources: Sequence[View],
+    *,
+    consistency: ConsistencyOptions | None = None,
+    solver: SolverOptions | None = None,
+    device: str | torch.device = "cpu",
+    geometric: bool | None = None,
+    max_memory_bytes: int | None = None,
+) -> RefineResult:
     """Hybrid confidence against ``sources``, then the depth-normal solver.
 
     Args:
@@ -88,7 +97,7 @@ def refine_view(view: View, sources: Sequence[View], *, consistency: Consistency
     if max_memory_bytes is not None and dev.type == "cpu":
         from idnrefine.solver.tiling import solve_tiled
 
-        solve = partial(solve_tiled, max_memory_bytes=max_memory_bytes)  # type: ignore[assignment]
+        solve = partial(solve_tiled, max_memory_bytes=max_memory_bytes)
     t0 = time.perf_counter()
     if view.depth is None:
         raise IdnError(f"view {view.name} has no input depth")
@@ -111,7 +120,8 @@ def refine_view(view: View, sources: Sequence[View], *, consistency: Consistency
     valid_in = np.isfinite(view.depth) & (view.depth > 0)
     c_in = c_d[0, 0].cpu().numpy()
     stats = {
-        "height": view.height, "width": view.width,
+        "height": view.height,
+        "width": view.width,
         "coverage_before": float(valid_in.mean()),
         "coverage_after": float(np.mean(np.isfinite(depth) & (depth > 0))),
         "coverage_solver": filled_by_solver,
@@ -123,5 +133,12 @@ def refine_view(view: View, sources: Sequence[View], *, consistency: Consistency
         "seconds_solve": round(t2 - t1, 4),
         "seconds": round(time.perf_counter() - t0, 4),
     }
-    return RefineResult(view.name, depth.astype(np.float32), normal.astype(np.float32), conf_d.astype(np.float32),
-                        conf_n.astype(np.float32), c_in.astype(np.float32), stats)
+    return RefineResult(
+        view.name,
+        depth.astype(np.float32),
+        normal.astype(np.float32),
+        conf_d.astype(np.float32),
+        conf_n.astype(np.float32),
+        c_in.astype(np.float32),
+        stats,
+    )

@@ -29,8 +29,7 @@ def target_size(height: int, width: int, max_image_size: int | None) -> tuple[in
     return max(1, int(round(height * s))), max(1, int(round(width * s)))
 
 
-def _winners(valid: np.ndarray, conf: np.ndarray | None, h2: int, w2: int
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _winners(valid: np.ndarray, conf: np.ndarray | None, h2: int, w2: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each low-resolution pixel hit by valid input pixels, the input pixel that wins.
 
     Returns ``(target index, v, u)`` of the winners (flat index into ``(h2, w2)``).
@@ -67,8 +66,12 @@ def downscale_view(view: View, max_image_size: int | None) -> View:
     if (h2, w2) == (h, w):
         return view
     sx, sy = w2 / w, h2 / h
-    out = replace(view, image=cv2.resize(view.image, (w2, h2), interpolation=cv2.INTER_AREA),
-                  K=scale_intrinsics(np.asarray(view.K, np.float64), sx, sy), meta=dict(view.meta, scale=(sx, sy)))
+    out = replace(
+        view,
+        image=cv2.resize(view.image, (w2, h2), interpolation=cv2.INTER_AREA),
+        K=scale_intrinsics(np.asarray(view.K, np.float64), sx, sy),
+        meta=dict(view.meta, scale=(sx, sy)),
+    )
     if view.gt_depth is not None:
         gt = np.asarray(view.gt_depth)
         out.gt_depth = _splat(gt, _winners(np.isfinite(gt) & (gt > 0), None, h2, w2), h2, w2)
@@ -113,8 +116,14 @@ def upscale_result(res: RefineResult, small: View, full: View) -> RefineResult:
     normal = n_j.astype(np.float32)
     norm = np.linalg.norm(normal, axis=-1, keepdims=True)
     normal = np.where(norm > 1e-6, normal / np.maximum(norm, 1e-6), normal).astype(np.float32)
-    return replace(res, depth=depth, normal=normal, confidence=res.confidence[vc, uc],
-                   confidence_normal=res.confidence_normal[vc, uc], input_confidence=res.input_confidence[vc, uc])
+    return replace(
+        res,
+        depth=depth,
+        normal=normal,
+        confidence=res.confidence[vc, uc],
+        confidence_normal=res.confidence_normal[vc, uc],
+        input_confidence=res.input_confidence[vc, uc],
+    )
 
 
 def match_size(image: np.ndarray, K: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -122,5 +131,7 @@ def match_size(image: np.ndarray, K: np.ndarray, height: int, width: int) -> tup
     h, w = image.shape[:2]
     if (h, w) == (height, width):
         return image, K
-    return (cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA),
-            scale_intrinsics(np.asarray(K, np.float64), width / w, height / h))
+    return (
+        cv2.resize(image, (width, height), interpolation=cv2.INTER_AREA),
+        scale_intrinsics(np.asarray(K, np.float64), width / w, height / h),
+    )

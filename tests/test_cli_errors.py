@@ -7,9 +7,9 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from helpers import tree_hash
 
 from idnrefine.cli import main
-from helpers import tree_hash
 
 
 @pytest.fixture

@@ -6,9 +6,9 @@ import json
 
 import pytest
 from click.testing import CliRunner
+from helpers import tree_hash
 
 from idnrefine.cli import main
-from helpers import tree_hash
 
 pytestmark = [pytest.mark.realdata, pytest.mark.slow, pytest.mark.usefixtures("one_torch_thread")]
 

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from idnrefine.evaluation.metrics import aggregate, depth_metrics, evaluate_view, normal_metrics
 from idnrefine.evaluation.evaluate import format_table
+from idnrefine.evaluation.metrics import aggregate, depth_metrics, evaluate_view, normal_metrics
 
 
 def test_depth_metrics_by_hand():

@@ -8,13 +8,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import tree_hash
 
 from idnrefine.errors import IdnError
 from idnrefine.io.colmap import find_model, read_colmap, sparse_confidence, sparse_depth, undistort_workspace
 from idnrefine.io.colmap_dense import write_array
-from idnrefine.records import Scene, View
 from idnrefine.io.workspace import OutputWorkspace
-from helpers import tree_hash
+from idnrefine.records import Scene, View
 
 pycolmap = pytest.importorskip("pycolmap")
 

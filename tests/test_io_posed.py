@@ -9,10 +9,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from helpers import tree_hash
 
 from idnrefine.errors import IdnError
 from idnrefine.io.posed import detect_layout, read_posed, write_idn_folder
-from helpers import tree_hash
 
 
 def c2w(T: np.ndarray) -> np.ndarray:

@@ -6,8 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, depth_range,
-                                  preview_strip, save_png, strip_range)
+from idnrefine.io.preview import (
+    colorize_confidence,
+    colorize_depth,
+    colorize_normal,
+    depth_range,
+    preview_strip,
+    save_png,
+    strip_range,
+)
 
 
 def test_colorize_depth_range_and_missing():

@@ -11,8 +11,8 @@ import torch
 
 from idnrefine.errors import IdnError
 from idnrefine.mvs.network import IDNMVSNet, NetworkConfig, NetworkPredictor, load_checkpoint, save_checkpoint
-from idnrefine.options import LossWeights
 from idnrefine.mvs.train import collate, load_config, synthetic_samples, train, training_loss
+from idnrefine.options import LossWeights
 
 TINY = NetworkConfig(features=8, groups=2, channels3d=4, planes=16, normal_channels=8)
 

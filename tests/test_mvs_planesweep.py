@@ -8,8 +8,15 @@ import torch
 
 from idnrefine.demo.scene import make_demo_scene
 from idnrefine.mvs.depth_range import auto_depth_range, range_candidates, triangulate_depths
-from idnrefine.mvs.planesweep import (best_k_mean, guided_filter, inverse_depth_planes, plane_sweep,
-                                      winner_take_all, zncc_cost, box_filter)
+from idnrefine.mvs.planesweep import (
+    best_k_mean,
+    box_filter,
+    guided_filter,
+    inverse_depth_planes,
+    plane_sweep,
+    winner_take_all,
+    zncc_cost,
+)
 from idnrefine.mvs.predictor import PlaneSweepPredictor
 from idnrefine.mvs.stage import predict_view, view_tensors
 from idnrefine.mvs.views import pair_scores, select_sources

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-import dataclasses
 
 from idnrefine.io import colmap_dense
 from idnrefine.options import RUN_SOLVER, RunOptions

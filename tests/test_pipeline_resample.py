@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from idnrefine.records import View
-from idnrefine.records import RefineResult
+from idnrefine.records import RefineResult, View
 from idnrefine.resample import downscale_view, upscale_result
 
 

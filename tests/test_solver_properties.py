@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
+from idnrefine.demo.planes import corrupt, four_planes, intrinsics, plane_maps
 from idnrefine.geometry import neighbour_offsets, shift
 from idnrefine.solver import bilateral_affinity, solve
-from idnrefine.demo.planes import corrupt, four_planes, intrinsics, plane_maps
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -80,11 +80,20 @@ def _splat_min_depth(points_tgt: Tensor, K_tgt: Tensor, valid: Tensor, h: int, w
     return out.view(b, 1, h, w)
 
 
-def source_evidence(depth: Tensor, K: Tensor, cam_from_world: Tensor,
-                    src_depth: Tensor, src_K: Tensor, src_cam_from_world: Tensor, *,
-                    tau: float = DEFAULT_TAU, normal: Tensor | None = None,
-                    src_normal: Tensor | None = None, max_normal_angle_deg: float = 30.0,
-                    free_space: bool = True) -> SourceEvidence:
+def source_evidence(
+    depth: Tensor,
+    K: Tensor,
+    cam_from_world: Tensor,
+    src_depth: Tensor,
+    src_K: Tensor,
+    src_cam_from_world: Tensor,
+    *,
+    tau: float = DEFAULT_TAU,
+    normal: Tensor | None = None,
+    src_normal: Tensor | None = None,
+    max_normal_angle_deg: float = 30.0,
+    free_space: bool = True,
+) -> SourceEvidence:
     """Consistency of a target depth map with one source view.
 
     Args:
@@ -147,8 +156,9 @@ def source_evidence(depth: Tensor, K: Tensor, cam_from_world: Tensor,
     return SourceEvidence(depth=agree, normal=n_agree, observed=observed)
 
 
-def combine_evidence(evidence: Tensor, observed: Tensor, *, rule: str = "kth", k: int = 2,
-                     unobserved: float | Tensor = 1.0) -> tuple[Tensor, Tensor]:
+def combine_evidence(
+    evidence: Tensor, observed: Tensor, *, rule: str = "kth", k: int = 2, unobserved: float | Tensor = 1.0
+) -> tuple[Tensor, Tensor]:
     """Combine per-source agreement into one confidence.
 
     Args:
@@ -202,12 +212,23 @@ class GeometricConfidence:
     observed: Tensor
 
 
-def geometric_confidence(depth: Tensor, K: Tensor, cam_from_world: Tensor,
-                         src_depths: Sequence[Tensor], src_Ks: Sequence[Tensor],
-                         src_cam_from_worlds: Sequence[Tensor], *, tau: float = DEFAULT_TAU,
-                         rule: str = "kth", k: int = 2, unobserved: float | Tensor = 1.0,
-                         normal: Tensor | None = None, src_normals: Sequence[Tensor | None] | None = None,
-                         max_normal_angle_deg: float = 30.0, free_space: bool = True) -> GeometricConfidence:
+def geometric_confidence(
+    depth: Tensor,
+    K: Tensor,
+    cam_from_world: Tensor,
+    src_depths: Sequence[Tensor],
+    src_Ks: Sequence[Tensor],
+    src_cam_from_worlds: Sequence[Tensor],
+    *,
+    tau: float = DEFAULT_TAU,
+    rule: str = "kth",
+    k: int = 2,
+    unobserved: float | Tensor = 1.0,
+    normal: Tensor | None = None,
+    src_normals: Sequence[Tensor | None] | None = None,
+    max_normal_angle_deg: float = 30.0,
+    free_space: bool = True,
+) -> GeometricConfidence:
     """Geometric consistency of a target depth map with several source views.
 
     Args:
@@ -223,8 +244,19 @@ def geometric_confidence(depth: Tensor, K: Tensor, cam_from_world: Tensor,
     src_normals = list(src_normals) if src_normals is not None else [None] * len(src_depths)
     ev_d, ev_n, obs = [], [], []
     for sd, sK, sT, sn in zip(src_depths, src_Ks, src_cam_from_worlds, src_normals):
-        e = source_evidence(depth, K, cam_from_world, sd, sK, sT, tau=tau, normal=normal, src_normal=sn,
-                            max_normal_angle_deg=max_normal_angle_deg, free_space=free_space)
+        e = source_evidence(
+            depth,
+            K,
+            cam_from_world,
+            sd,
+            sK,
+            sT,
+            tau=tau,
+            normal=normal,
+            src_normal=sn,
+            max_normal_angle_deg=max_normal_angle_deg,
+            free_space=free_space,
+        )
         ev_d.append(e.depth)
         obs.append(e.observed)
         # a source without normals still vouches for the normal through its depth

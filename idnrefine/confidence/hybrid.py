@@ -16,8 +16,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import torch
 
@@ -61,10 +61,19 @@ def input_confidence(depth: Tensor, confidence: Tensor | None = None) -> Tensor:
     return torch.where(valid, c, torch.zeros_like(c))
 
 
-def view_confidence(view: View, sources: Sequence[View], *, device: torch.device | str = "cpu",
-                    tau: float = DEFAULT_TAU, rule: str = "kth", k: int = 2, unobserved: float = 1.0,
-                    max_normal_angle_deg: float = 30.0, free_space: bool = True,
-                    geometric: bool | None = None) -> HybridConfidence:
+def view_confidence(
+    view: View,
+    sources: Sequence[View],
+    *,
+    device: torch.device | str = "cpu",
+    tau: float = DEFAULT_TAU,
+    rule: str = "kth",
+    k: int = 2,
+    unobserved: float = 1.0,
+    max_normal_angle_deg: float = 30.0,
+    free_space: bool = True,
+    geometric: bool | None = None,
+) -> HybridConfidence:
     """Hybrid confidence of one view's depth (and normals) against its source views.
 
     Args:
@@ -87,15 +96,25 @@ def view_confidence(view: View, sources: Sequence[View], *, device: torch.device
     srcs = [s for s in sources if s.depth is not None]
     if not geometric or not srcs:
         ones = torch.where(geometry.valid_depth(d), torch.ones_like(d), torch.zeros_like(d))
-        return HybridConfidence(c_in, None if n is None else c_in.clone(), c_in, ones,
-                                torch.zeros_like(d, dtype=torch.int64))
+        return HybridConfidence(
+            c_in, None if n is None else c_in.clone(), c_in, ones, torch.zeros_like(d, dtype=torch.int64)
+        )
     g = geometric_confidence(
-        d, matrix_tensor(view.K, device), matrix_tensor(view.cam_from_world, device),
-        [map_tensor(s.depth, device) for s in srcs], [matrix_tensor(s.K, device) for s in srcs],
-        [matrix_tensor(s.cam_from_world, device) for s in srcs], tau=tau, rule=rule, k=k,
-        unobserved=unobserved, normal=n,
+        d,
+        matrix_tensor(view.K, device),
+        matrix_tensor(view.cam_from_world, device),
+        [map_tensor(s.depth, device) for s in srcs],
+        [matrix_tensor(s.K, device) for s in srcs],
+        [matrix_tensor(s.cam_from_world, device) for s in srcs],
+        tau=tau,
+        rule=rule,
+        k=k,
+        unobserved=unobserved,
+        normal=n,
         src_normals=[None if s.normal is None else map_tensor(s.normal, device) for s in srcs],
-        max_normal_angle_deg=max_normal_angle_deg, free_space=free_space)
+        max_normal_angle_deg=max_normal_angle_deg,
+        free_space=free_space,
+    )
     c_d = c_in * g.depth
     c_n = None if n is None or g.normal is None else c_in * g.normal
     return HybridConfidence(c_d, c_n, c_in, g.depth, g.observed)

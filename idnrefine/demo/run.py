@@ -5,8 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 from idnrefine.io.atomic import write_text_atomic
 from idnrefine.options import RunOptions
@@ -14,8 +14,14 @@ from idnrefine.options import RunOptions
 Progress = Callable[[str, int, int], None]
 
 
-def run_demo(root: str | Path = "idnrefine-demo", *, seed: int = 0, options: RunOptions | None = None,
-             device: str | None = None, progress: Progress | None = None) -> dict:
+def run_demo(
+    root: str | Path = "idnrefine-demo",
+    *,
+    seed: int = 0,
+    options: RunOptions | None = None,
+    device: str | None = None,
+    progress: Progress | None = None,
+) -> dict:
     """Build the scene under ``root``, run ``colmap`` and ``fuse`` on it and evaluate.
 
     Layout: ``root/colmap`` (input COLMAP workspace), ``root/ground-truth`` (idn layout),
@@ -44,7 +50,9 @@ def run_demo(root: str | Path = "idnrefine-demo", *, seed: int = 0, options: Run
     ws, gt_dir, demo = write_demo(root, seed=seed)
     say("scene", 1, 1)
     refined = root / "refined"
-    opts = dataclasses.replace(options or RunOptions(), overwrite=True, **({} if device is None else {"device": device}))
+    opts = dataclasses.replace(options or RunOptions(), overwrite=True)
+    if device is not None:
+        opts = dataclasses.replace(opts, device=device)
     run = run_colmap(ws, refined, opts, input="dense", progress=progress)
     mesh = root / "mesh.ply"
     fusion = fuse_workspace(refined, mesh, device=opts.device, progress=progress)
@@ -60,9 +68,17 @@ def run_demo(root: str | Path = "idnrefine-demo", *, seed: int = 0, options: Run
         "refined@input": evaluate_scenes(out, gt, mask=raw)["mean"],
     }
     say("eval", 1, 1)
-    summary = {"root": str(root), "workspace": str(ws), "ground_truth": str(gt_dir), "refined": str(refined),
-               "previews": str(refined / "previews"), "mesh": str(mesh), "eval": rows,
-               "refine": {k: v for k, v in run.items() if k != "per_view"}, "fusion": fusion,
-               "seconds": round(time.perf_counter() - t0, 2)}
+    summary = {
+        "root": str(root),
+        "workspace": str(ws),
+        "ground_truth": str(gt_dir),
+        "refined": str(refined),
+        "previews": str(refined / "previews"),
+        "mesh": str(mesh),
+        "eval": rows,
+        "refine": {k: v for k, v in run.items() if k != "per_view"},
+        "fusion": fusion,
+        "seconds": round(time.perf_counter() - t0, 2),
+    }
     write_text_atomic(root / "demo.json", json.dumps(summary, indent=2, default=float))
     return summary

@@ -63,18 +63,45 @@ def room() -> list[Quad]:
     """The scene's rectangles (world frame: x right, y down, z into the room; metres)."""
     W, top, floor, depth = 2.2, -1.2, 1.0, 5.0
     quads = [
-        Quad(np.array([-W, floor, -1.0]), np.array([2 * W, 0, 0.0]), np.array([0, 0, depth + 1.0]), (150, 110, 80),
-             name="floor"),
-        Quad(np.array([-W, top, -1.0]), np.array([2 * W, 0, 0.0]), np.array([0, 0, depth + 1.0]), (190, 190, 170),
-             name="ceiling"),
-        Quad(np.array([-W, top, depth]), np.array([2 * W, 0, 0.0]), np.array([0, floor - top, 0.0]), (90, 130, 170),
-             name="back"),
-        Quad(np.array([-W, top, -1.0]), np.array([0, 0, depth + 1.0]), np.array([0, floor - top, 0.0]), (170, 90, 90),
-             name="left"),
-        Quad(np.array([W, top, -1.0]), np.array([0, 0, depth + 1.0]), np.array([0, floor - top, 0.0]), (236, 236, 230),
-             contrast=3.0, name="right"),
-        Quad(np.array([0.3, floor, 2.3]), np.array([1.3, 0, 0.0]), np.array([0, -0.9, 1.0]), (90, 160, 90),
-             name="panel"),
+        Quad(
+            np.array([-W, floor, -1.0]),
+            np.array([2 * W, 0, 0.0]),
+            np.array([0, 0, depth + 1.0]),
+            (150, 110, 80),
+            name="floor",
+        ),
+        Quad(
+            np.array([-W, top, -1.0]),
+            np.array([2 * W, 0, 0.0]),
+            np.array([0, 0, depth + 1.0]),
+            (190, 190, 170),
+            name="ceiling",
+        ),
+        Quad(
+            np.array([-W, top, depth]),
+            np.array([2 * W, 0, 0.0]),
+            np.array([0, floor - top, 0.0]),
+            (90, 130, 170),
+            name="back",
+        ),
+        Quad(
+            np.array([-W, top, -1.0]),
+            np.array([0, 0, depth + 1.0]),
+            np.array([0, floor - top, 0.0]),
+            (170, 90, 90),
+            name="left",
+        ),
+        Quad(
+            np.array([W, top, -1.0]),
+            np.array([0, 0, depth + 1.0]),
+            np.array([0, floor - top, 0.0]),
+            (236, 236, 230),
+            contrast=3.0,
+            name="right",
+        ),
+        Quad(
+            np.array([0.3, floor, 2.3]), np.array([1.3, 0, 0.0]), np.array([0, -0.9, 1.0]), (90, 160, 90), name="panel"
+        ),
     ]
     quads += _box(np.array([-1.3, 0.25, 2.5]), np.array([-0.35, floor, 3.3]), (200, 170, 60), "box")
     return quads
@@ -107,8 +134,9 @@ def look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
     return T
 
 
-def render(quads: list[Quad], K: np.ndarray, cam_from_world: np.ndarray, h: int, w: int,
-           tables: list[list[np.ndarray]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def render(
+    quads: list[Quad], K: np.ndarray, cam_from_world: np.ndarray, h: int, w: int, tables: list[list[np.ndarray]]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Ray-cast the quads.
 
     Returns:
@@ -155,8 +183,12 @@ def render(quads: list[Quad], K: np.ndarray, cam_from_world: np.ndarray, h: int,
     flip = (normal * r_cam.T).sum(1) > 0
     normal[flip] *= -1
     image = np.clip(np.round(image), 0, 255).astype(np.uint8).reshape(h, w, 3)
-    return (image, depth.reshape(h, w).astype(np.float32), normal.reshape(h, w, 3).astype(np.float32),
-            hit.reshape(h, w))
+    return (
+        image,
+        depth.reshape(h, w).astype(np.float32),
+        normal.reshape(h, w, 3).astype(np.float32),
+        hit.reshape(h, w),
+    )
 
 
 def _blob(h: int, w: int, cy: float, cx: float, ry: float, rx: float) -> np.ndarray:
@@ -183,8 +215,9 @@ class DemoScene:
     outlier_masks: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def make_demo_scene(seed: int = 0, *, num_views: int = 5, width: int = 320, height: int = 240,
-                    num_points: int = 400) -> DemoScene:
+def make_demo_scene(
+    seed: int = 0, *, num_views: int = 5, width: int = 320, height: int = 240, num_points: int = 400
+) -> DemoScene:
     """Build the demo scene deterministically from ``seed`` (numpy only; about a second)."""
     rng = np.random.default_rng(seed)
     quads = room()
@@ -212,8 +245,9 @@ def make_demo_scene(seed: int = 0, *, num_views: int = 5, width: int = 320, heig
             keep &= ~_blob(height, width, ys[j], xs[j], 0.18 * height, 0.1 * width)
             keep &= ~(white & (rng.random(depth.shape) < 0.5))
         for _ in range(6):
-            keep &= ~_blob(height, width, rng.uniform(0, height), rng.uniform(0, width),
-                           rng.uniform(3, 12), rng.uniform(3, 12))
+            keep &= ~_blob(
+                height, width, rng.uniform(0, height), rng.uniform(0, width), rng.uniform(3, 12), rng.uniform(3, 12)
+            )
         speckle = rng.random(depth.shape) < 0.015
         noisy = np.where(speckle, depth * rng.uniform(0.6, 1.6, depth.shape), noisy).astype(np.float32)
         # one coherent wrong patch (a mismatch): 12 % too far or too near
@@ -226,13 +260,25 @@ def make_demo_scene(seed: int = 0, *, num_views: int = 5, width: int = 320, heig
         junk = rng.standard_normal(normal.shape).astype(np.float32)
         nn = np.where(bad[..., None], junk, nn)
         nn /= np.maximum(np.linalg.norm(nn, axis=-1, keepdims=True), 1e-6)
-        r = (np.stack([*np.meshgrid(np.arange(width), np.arange(height)), np.ones((height, width))], -1)
-             @ np.linalg.inv(K).T)
+        r = (
+            np.stack([*np.meshgrid(np.arange(width), np.arange(height)), np.ones((height, width))], -1)
+            @ np.linalg.inv(K).T
+        )
         nn = np.where(((nn * r).sum(-1) > 0)[..., None], -nn, nn)
         nn = np.where(keep[..., None], nn, 0.0).astype(np.float32)
 
-        views.append(View(name=name, image=img, K=K.copy(), cam_from_world=T, depth=noisy, normal=nn,
-                          gt_depth=depth, meta={"input": "dense", "source": "demo"}))
+        views.append(
+            View(
+                name=name,
+                image=img,
+                K=K.copy(),
+                cam_from_world=T,
+                depth=noisy,
+                normal=nn,
+                gt_depth=depth,
+                meta={"input": "dense", "source": "demo"},
+            )
+        )
         demo.gt_normals[name] = normal
         demo.outlier_masks[name] = blob
 
@@ -343,9 +389,19 @@ def write_demo(root: str | Path, seed: int = 0, **kwargs) -> tuple[Path, Path, D
         colmap_dense.write_array(ws / "stereo" / "depth_maps" / f"{v.name}.geometric.bin", v.depth)
         colmap_dense.write_array(ws / "stereo" / "normal_maps" / f"{v.name}.geometric.bin", v.normal)
     _write_sparse(demo, ws / "sparse")
-    gt_views = [View(name=v.name, image=v.image, K=v.K, cam_from_world=v.cam_from_world, depth=v.gt_depth,
-                     normal=demo.gt_normals[v.name], gt_depth=v.gt_depth, meta={"source": "demo"})
-                for v in demo.scene.views]
+    gt_views = [
+        View(
+            name=v.name,
+            image=v.image,
+            K=v.K,
+            cam_from_world=v.cam_from_world,
+            depth=v.gt_depth,
+            normal=demo.gt_normals[v.name],
+            gt_depth=v.gt_depth,
+            meta={"source": "demo"},
+        )
+        for v in demo.scene.views
+    ]
     gt = root / "ground-truth"
     write_idn_folder(gt, gt_views, depth_scale=1000)
     return ws, gt, demo

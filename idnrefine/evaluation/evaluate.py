@@ -16,11 +16,22 @@ from idnrefine.io.atomic import write_text_atomic
 from idnrefine.records import Scene, View
 
 #: columns of the printed table: (key, header, format)
-TABLE = (("abs_rel", "AbsRel", "{:.4f}"), ("abs_diff", "AbsDiff", "{:.4f}"), ("sq_rel", "SqRel", "{:.4f}"),
-         ("rmse", "RMSE", "{:.4f}"), ("rmse_log", "RMSElog", "{:.4f}"), ("delta1", "d<1.25", "{:.3f}"),
-         ("delta2", "d<1.25²", "{:.3f}"), ("delta3", "d<1.25³", "{:.3f}"), ("completeness", "complete", "{:.3f}"),
-         ("normal_mean", "n-mean°", "{:.2f}"), ("normal_median", "n-med°", "{:.2f}"),
-         ("normal_11", "<11.25°", "{:.1f}"), ("normal_22", "<22.5°", "{:.1f}"), ("normal_30", "<30°", "{:.1f}"))
+TABLE = (
+    ("abs_rel", "AbsRel", "{:.4f}"),
+    ("abs_diff", "AbsDiff", "{:.4f}"),
+    ("sq_rel", "SqRel", "{:.4f}"),
+    ("rmse", "RMSE", "{:.4f}"),
+    ("rmse_log", "RMSElog", "{:.4f}"),
+    ("delta1", "d<1.25", "{:.3f}"),
+    ("delta2", "d<1.25²", "{:.3f}"),
+    ("delta3", "d<1.25³", "{:.3f}"),
+    ("completeness", "complete", "{:.3f}"),
+    ("normal_mean", "n-mean°", "{:.2f}"),
+    ("normal_median", "n-med°", "{:.2f}"),
+    ("normal_11", "<11.25°", "{:.1f}"),
+    ("normal_22", "<22.5°", "{:.1f}"),
+    ("normal_30", "<30°", "{:.1f}"),
+)
 
 
 def _gt_depth(v: View) -> np.ndarray | None:
@@ -101,9 +112,10 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     heads = {k: h for k, h, _ in TABLE}
     fmts = {k: f for k, _, f in TABLE}
     label_w = max([len(l) for l in rows] + [4])
-    cells = {l: [("-" if (v := r.get(k, math.nan)) is None or not math.isfinite(v) else fmts[k].format(v))
-                 for k in keys]
-             for l, r in rows.items()}
+    cells = {
+        l: [("-" if (v := r.get(k, math.nan)) is None or not math.isfinite(v) else fmts[k].format(v)) for k in keys]
+        for l, r in rows.items()
+    }
     widths = [max(len(heads[k]), *(len(c[i]) for c in cells.values())) for i, k in enumerate(keys)]
     line = " ".join([" " * label_w] + [heads[k].rjust(w) for k, w in zip(keys, widths)])
     out = [line]
@@ -112,8 +124,14 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(out)
 
 
-def evaluate_workspace(pred: str | Path, gt: str | Path, *, align: bool = False, json_path: str | Path | None = None,
-                       images: Sequence[str] | None = None) -> dict:
+def evaluate_workspace(
+    pred: str | Path,
+    gt: str | Path,
+    *,
+    align: bool = False,
+    json_path: str | Path | None = None,
+    images: Sequence[str] | None = None,
+) -> dict:
     """``idnrefine eval``: an output workspace of ours against ground truth; writes JSON.
 
     Args:

@@ -32,8 +32,9 @@ def median_scale(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.median(gt[m]) / np.median(pred[m]))
 
 
-def depth_metrics(pred: np.ndarray, gt: np.ndarray, *, align: bool = False,
-                  min_depth: float = 0.0, max_depth: float = math.inf) -> dict[str, float]:
+def depth_metrics(
+    pred: np.ndarray, gt: np.ndarray, *, align: bool = False, min_depth: float = 0.0, max_depth: float = math.inf
+) -> dict[str, float]:
     """Depth errors of ``pred`` against ``gt``.
 
     Args:
@@ -55,24 +56,29 @@ def depth_metrics(pred: np.ndarray, gt: np.ndarray, *, align: bool = False,
     p = pred * s
     m = g_ok & _valid(p)
     n_gt = int(g_ok.sum())
-    out: dict[str, float] = {"completeness": float(m.sum() / n_gt) if n_gt else math.nan,
-                             "pixels": float(m.sum()), "scale": s}
+    out: dict[str, float] = {
+        "completeness": float(m.sum() / n_gt) if n_gt else math.nan,
+        "pixels": float(m.sum()),
+        "scale": s,
+    }
     if not m.any():
         out.update({k: math.nan for k in DEPTH_KEYS if k != "completeness"})
         return out
     pv, gv = p[m], gt[m]
     diff = pv - gv
     ratio = np.maximum(pv / gv, gv / pv)
-    out.update({
-        "abs_rel": float(np.mean(np.abs(diff) / gv)),
-        "abs_diff": float(np.mean(np.abs(diff))),
-        "sq_rel": float(np.mean(diff ** 2 / gv)),
-        "rmse": float(np.sqrt(np.mean(diff ** 2))),
-        "rmse_log": float(np.sqrt(np.mean((np.log(pv) - np.log(gv)) ** 2))),
-        "delta1": float(np.mean(ratio < 1.25)),
-        "delta2": float(np.mean(ratio < 1.25 ** 2)),
-        "delta3": float(np.mean(ratio < 1.25 ** 3)),
-    })
+    out.update(
+        {
+            "abs_rel": float(np.mean(np.abs(diff) / gv)),
+            "abs_diff": float(np.mean(np.abs(diff))),
+            "sq_rel": float(np.mean(diff**2 / gv)),
+            "rmse": float(np.sqrt(np.mean(diff**2))),
+            "rmse_log": float(np.sqrt(np.mean((np.log(pv) - np.log(gv)) ** 2))),
+            "delta1": float(np.mean(ratio < 1.25)),
+            "delta2": float(np.mean(ratio < 1.25**2)),
+            "delta3": float(np.mean(ratio < 1.25**3)),
+        }
+    )
     return out
 
 
@@ -122,9 +128,15 @@ def gt_normals_from_depth(gt_depth: np.ndarray, K: np.ndarray) -> tuple[np.ndarr
     return n[0].permute(1, 2, 0).numpy().astype(np.float32), (support[0, 0] > 0.9).numpy() & _valid(gt_depth)
 
 
-def evaluate_view(pred_depth: np.ndarray, gt_depth: np.ndarray, *, K: np.ndarray | None = None,
-                  pred_normal: np.ndarray | None = None, gt_normal: np.ndarray | None = None,
-                  align: bool = False) -> dict[str, float]:
+def evaluate_view(
+    pred_depth: np.ndarray,
+    gt_depth: np.ndarray,
+    *,
+    K: np.ndarray | None = None,
+    pred_normal: np.ndarray | None = None,
+    gt_normal: np.ndarray | None = None,
+    align: bool = False,
+) -> dict[str, float]:
     """Depth metrics plus, where a predicted normal is given, normal metrics.
 
     Ground-truth normals come from ``gt_normal`` or, with ``K``, from the ground-truth depth.

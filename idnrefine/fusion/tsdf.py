@@ -59,9 +59,16 @@ def _valid_depths(scene: Scene, min_confidence: float) -> np.ndarray:
     return np.concatenate(vals) if vals else np.zeros(0, np.float32)
 
 
-def choose_params(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: float = 5.0,
-                  max_depth: float | None = None, min_confidence: float = 0.0, voxel_pixels: float = 2.0,
-                  device: str = "auto") -> FusionParams:
+def choose_params(
+    scene: Scene,
+    *,
+    voxel_size: float | None = None,
+    trunc_voxels: float = 5.0,
+    max_depth: float | None = None,
+    min_confidence: float = 0.0,
+    voxel_pixels: float = 2.0,
+    device: str = "auto",
+) -> FusionParams:
     """Fusion parameters from the scene's own scale (see the module docstring)."""
     d = _valid_depths(scene, min_confidence)
     if d.size == 0:
@@ -115,9 +122,16 @@ def _initial_blocks(pixels: int, device: str) -> int:
     return int(min(max(20000, pixels // 32), 400000))
 
 
-def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: float = 5.0,
-               max_depth: float | None = None, min_confidence: float = 0.0, device: str = "auto",
-               progress: Progress | None = None):
+def fuse_scene(
+    scene: Scene,
+    *,
+    voxel_size: float | None = None,
+    trunc_voxels: float = 5.0,
+    max_depth: float | None = None,
+    min_confidence: float = 0.0,
+    device: str = "auto",
+    progress: Progress | None = None,
+):
     """Integrate every view's depth (and colour) into a TSDF and extract a mesh and a point cloud.
 
     Args:
@@ -132,16 +146,26 @@ def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: f
     import open3d as o3d
     import open3d.core as o3c
 
-    p = choose_params(scene, voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth,
-                      min_confidence=min_confidence, device=device)
+    p = choose_params(
+        scene,
+        voxel_size=voxel_size,
+        trunc_voxels=trunc_voxels,
+        max_depth=max_depth,
+        min_confidence=min_confidence,
+        device=device,
+    )
     dev = o3c.Device(p.device)
     cpu = o3c.Device("CPU:0")  # the intrinsics and poses stay on the host
     pixels = sum(v.height * v.width for v in scene.views)
     vbg = o3d.t.geometry.VoxelBlockGrid(
-        attr_names=("tsdf", "weight", "color"), attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
+        attr_names=("tsdf", "weight", "color"),
+        attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=(o3c.SizeVector([1]), o3c.SizeVector([1]), o3c.SizeVector([3])),
-        voxel_size=p.voxel_size, block_resolution=16,
-        block_count=_initial_blocks(pixels, p.device), device=dev)
+        voxel_size=p.voxel_size,
+        block_resolution=16,
+        block_count=_initial_blocks(pixels, p.device),
+        device=dev,
+    )
     n = len(scene.views)
     for i, v in enumerate(scene.views):
         if v.depth is None:
@@ -165,10 +189,19 @@ def fuse_scene(scene: Scene, *, voxel_size: float | None = None, trunc_voxels: f
     return mesh, cloud, p
 
 
-def fuse_workspace(root: str | Path, mesh_path: str | Path, *, points_path: str | Path | None = None,
-                   voxel_size: float | None = None, trunc_voxels: float = 5.0, max_depth: float | None = None,
-                   min_confidence: float = 0.0, device: str = "auto", images: list[str] | None = None,
-                   progress: Progress | None = None) -> dict:
+def fuse_workspace(
+    root: str | Path,
+    mesh_path: str | Path,
+    *,
+    points_path: str | Path | None = None,
+    voxel_size: float | None = None,
+    trunc_voxels: float = 5.0,
+    max_depth: float | None = None,
+    min_confidence: float = 0.0,
+    device: str = "auto",
+    images: list[str] | None = None,
+    progress: Progress | None = None,
+) -> dict:
     """Fuse an output workspace of ours into a mesh (PLY, atomic) and a JSON summary beside it.
 
     Args:
@@ -190,8 +223,15 @@ def fuse_workspace(root: str | Path, mesh_path: str | Path, *, points_path: str 
     scene = read_output_workspace(root, images=images)
     if not scene.views:
         raise IdnError("output workspace has no refined views to fuse", root)
-    mesh, cloud, p = fuse_scene(scene, voxel_size=voxel_size, trunc_voxels=trunc_voxels, max_depth=max_depth,
-                                min_confidence=min_confidence, device=device, progress=progress)
+    mesh, cloud, p = fuse_scene(
+        scene,
+        voxel_size=voxel_size,
+        trunc_voxels=trunc_voxels,
+        max_depth=max_depth,
+        min_confidence=min_confidence,
+        device=device,
+        progress=progress,
+    )
     nv, nt = len(mesh.vertices), len(mesh.triangles)
     if nv == 0:
         raise IdnError("fusion produced an empty mesh (try a larger --voxel-size or a lower --min-confidence)", root)

@@ -11,13 +11,22 @@ import importlib
 from idnrefine.records import Scene, View
 
 _LAZY = {
-    "read_array": "colmap_dense", "write_array": "colmap_dense",
-    "read_colmap": "colmap", "sparse_depth": "colmap", "undistort_workspace": "colmap",
-    "read_posed": "posed", "write_idn_folder": "posed",
-    "save_map": "maps", "load_map": "maps",
-    "colorize_depth": "preview", "colorize_normal": "preview", "colorize_confidence": "preview",
-    "preview_strip": "preview", "save_png": "preview",
-    "OutputWorkspace": "workspace", "read_output_workspace": "workspace",
+    "read_array": "colmap_dense",
+    "write_array": "colmap_dense",
+    "read_colmap": "colmap",
+    "sparse_depth": "colmap",
+    "undistort_workspace": "colmap",
+    "read_posed": "posed",
+    "write_idn_folder": "posed",
+    "save_map": "maps",
+    "load_map": "maps",
+    "colorize_depth": "preview",
+    "colorize_normal": "preview",
+    "colorize_confidence": "preview",
+    "preview_strip": "preview",
+    "save_png": "preview",
+    "OutputWorkspace": "workspace",
+    "read_output_workspace": "workspace",
 }
 
 __all__ = ["Scene", "View", *_LAZY]

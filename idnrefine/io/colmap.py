@@ -45,18 +45,20 @@ import torch
 
 from idnrefine.errors import IdnError
 from idnrefine.geometry import face_camera, project_world
-from idnrefine.tensors import map_tensor, matrix_tensor
 from idnrefine.io import colmap_dense
 from idnrefine.io.maps import check_shape, clean
 from idnrefine.records import Scene, View
+from idnrefine.tensors import map_tensor, matrix_tensor
 
 #: scale of the reprojection error in the sparse confidence, in pixels
 ERROR_SCALE_PX = 2.0
 #: scale of the track length in the sparse confidence (views beyond the first two)
 TRACK_SCALE = 2.0
-UNDISTORT_HINT = ("undistort it first: `colmap image_undistorter --image_path IMAGES --input_path MODEL "
-                  "--output_path OUT` or `idnrefine.io.colmap.undistort_workspace(MODEL_OR_WORKSPACE, OUT)` "
-                  "(pycolmap.undistort_images), then read OUT")
+UNDISTORT_HINT = (
+    "undistort it first: `colmap image_undistorter --image_path IMAGES --input_path MODEL "
+    "--output_path OUT` or `idnrefine.io.colmap.undistort_workspace(MODEL_OR_WORKSPACE, OUT)` "
+    "(pycolmap.undistort_images), then read OUT"
+)
 
 
 def _import_pycolmap():
@@ -94,8 +96,9 @@ def load_reconstruction(model_dir: str | Path):
     try:
         return pycolmap.Reconstruction(str(model_dir))
     except Exception as e:  # pycolmap raises ValueError/IndexError/RuntimeError on bad files
-        raise IdnError(f"corrupt or truncated COLMAP model ({type(e).__name__}: {str(e).strip()[:120]})",
-                       model_dir) from None
+        raise IdnError(
+            f"corrupt or truncated COLMAP model ({type(e).__name__}: {str(e).strip()[:120]})", model_dir
+        ) from None
 
 
 def camera_K(camera, model_dir: Path | None = None) -> np.ndarray:
@@ -113,8 +116,11 @@ def camera_K(camera, model_dir: Path | None = None) -> np.ndarray:
         # fisheye models are not pinhole even with zero distortion parameters
         perspective = bool(camera.is_perspective()) and "FISHEYE" not in name
         if not perspective or np.any(extra != 0):
-            raise IdnError(f"camera {camera.camera_id} has model {name} with distortion; the solver needs "
-                           f"PINHOLE cameras: {UNDISTORT_HINT}", model_dir)
+            raise IdnError(
+                f"camera {camera.camera_id} has model {name} with distortion; the solver needs "
+                f"PINHOLE cameras: {UNDISTORT_HINT}",
+                model_dir,
+            )
         return np.asarray(camera.calibration_matrix(), dtype=np.float64)
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
@@ -148,7 +154,7 @@ def sparse_confidence(track_len: np.ndarray, error: np.ndarray) -> np.ndarray:
     t = np.asarray(track_len, dtype=np.float64)
     e = np.asarray(error, dtype=np.float64)
     e = np.where(np.isfinite(e) & (e > 0), e, 0.0)
-    c = (1.0 - np.exp(-np.maximum(t - 1.0, 0.0) / TRACK_SCALE)) * np.exp(-(e / ERROR_SCALE_PX) ** 2)
+    c = (1.0 - np.exp(-np.maximum(t - 1.0, 0.0) / TRACK_SCALE)) * np.exp(-((e / ERROR_SCALE_PX) ** 2))
     return np.clip(c, 0.0, 1.0).astype(np.float32)
 
 
@@ -198,8 +204,10 @@ def sparse_depth(view: View, scene: Scene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _dense_paths(ws: Path, name: str, map_type: str) -> tuple[Path, Path]:
-    return (ws / "stereo" / "depth_maps" / f"{name}.{map_type}.bin",
-            ws / "stereo" / "normal_maps" / f"{name}.{map_type}.bin")
+    return (
+        ws / "stereo" / "depth_maps" / f"{name}.{map_type}.bin",
+        ws / "stereo" / "normal_maps" / f"{name}.{map_type}.bin",
+    )
 
 
 def _choose_map_type(ws: Path, names: Sequence[str]) -> str | None:
@@ -211,8 +219,7 @@ def _choose_map_type(ws: Path, names: Sequence[str]) -> str | None:
     return None
 
 
-def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool = True
-                 ) -> tuple[Scene, Path]:
+def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool = True) -> tuple[Scene, Path]:
     """Views (image, K, pose, point_ids) and points of the model in ``ws``; maps not read."""
     model_dir = find_model(ws)
     rec = load_reconstruction(model_dir)
@@ -242,8 +249,14 @@ def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool
     if not image_dir.is_dir():
         raise IdnError("images/ folder not found beside the sparse model", image_dir)
     Ks: dict[int, np.ndarray] = {}
-    scene = Scene(views=[], points=points, point_errors=errors, point_track_lengths=tracks, root=ws,
-                  meta={"source": "colmap", "model": str(model_dir)})
+    scene = Scene(
+        views=[],
+        points=points,
+        point_errors=errors,
+        point_track_lengths=tracks,
+        root=ws,
+        meta={"source": "colmap", "model": str(model_dir)},
+    )
     for name in names:
         im = by_name[name]
         cam = rec.cameras[im.camera_id]
@@ -254,8 +267,17 @@ def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool
         check_shape(img, (cam.height, cam.width), path, "image")
         obs = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], dtype=np.int64)
         point_ids = np.unique(np.searchsorted(pids, obs)) if obs.size else np.zeros(0, np.int64)
-        scene.views.append(View(name=name, image=img, K=Ks[im.camera_id].copy(), cam_from_world=pose_matrix(im),
-                                point_ids=point_ids, image_path=path, meta={}))
+        scene.views.append(
+            View(
+                name=name,
+                image=img,
+                K=Ks[im.camera_id].copy(),
+                cam_from_world=pose_matrix(im),
+                point_ids=point_ids,
+                image_path=path,
+                meta={},
+            )
+        )
     return scene, model_dir
 
 
@@ -301,10 +323,18 @@ def read_colmap(workspace: str | Path, input: str = "auto", images: Sequence[str
     if input in ("auto", "dense"):
         map_type = _choose_map_type(ws, names)
         if map_type is None and input == "dense":
-            missing = next((n for n in names if not _dense_paths(ws, n, "geometric")[0].is_file()
-                            and not _dense_paths(ws, n, "photometric")[0].is_file()), names[0])
-            raise IdnError(f"no dense depth map (geometric or photometric) for image {missing!r}",
-                           ws / "stereo" / "depth_maps")
+            missing = next(
+                (
+                    n
+                    for n in names
+                    if not _dense_paths(ws, n, "geometric")[0].is_file()
+                    and not _dense_paths(ws, n, "photometric")[0].is_file()
+                ),
+                names[0],
+            )
+            raise IdnError(
+                f"no dense depth map (geometric or photometric) for image {missing!r}", ws / "stereo" / "depth_maps"
+            )
     kind = "dense" if map_type is not None else "sparse"
     scene.meta["input"] = kind
     if map_type:
@@ -323,8 +353,9 @@ def read_colmap(workspace: str | Path, input: str = "auto", images: Sequence[str
     return scene
 
 
-def undistort_workspace(src: str | Path, dst: str | Path, *, image_dir: str | Path | None = None,
-                        max_image_size: int = -1) -> Path:
+def undistort_workspace(
+    src: str | Path, dst: str | Path, *, image_dir: str | Path | None = None, max_image_size: int = -1
+) -> Path:
     """Undistort a COLMAP model and its images into a dense-workspace folder with PINHOLE cameras.
 
     Calls ``pycolmap.undistort_images`` (COLMAP's ``image_undistorter``); ``dst`` then has
@@ -352,8 +383,7 @@ def undistort_workspace(src: str | Path, dst: str | Path, *, image_dir: str | Pa
     opts = pycolmap.UndistortCameraOptions()
     opts.max_image_size = int(max_image_size)
     try:
-        pycolmap.undistort_images(str(dst), str(model_dir), str(images), output_type="COLMAP",
-                                  undistort_options=opts)
+        pycolmap.undistort_images(str(dst), str(model_dir), str(images), output_type="COLMAP", undistort_options=opts)
     except Exception as e:
         raise IdnError(f"undistortion failed: {e}", src) from None
     return dst

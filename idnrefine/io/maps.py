@@ -87,6 +87,7 @@ def check_shape(array: np.ndarray, hw: tuple[int, int], path: str | Path, what: 
 
 # ---------------------------------------------------------------------------------------- PFM
 
+
 def _encode_pfm(a: np.ndarray) -> bytes:
     h, w = a.shape[:2]
     tag = b"PF" if a.ndim == 3 else b"Pf"
@@ -100,10 +101,10 @@ def _read_pfm(path: Path) -> np.ndarray:
     tokens: list[bytes] = []
     i = 0
     while len(tokens) < 4 and i < min(len(data), 256):
-        while i < len(data) and data[i:i + 1].isspace():
+        while i < len(data) and data[i : i + 1].isspace():
             i += 1
         j = i
-        while j < len(data) and not data[j:j + 1].isspace():
+        while j < len(data) and not data[j : j + 1].isspace():
             j += 1
         tokens.append(data[i:j])
         i = j
@@ -126,6 +127,7 @@ def _read_pfm(path: Path) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------- EXR
+
 
 def _write_exr(path: Path, a: np.ndarray, kind: str) -> None:
     import OpenEXR
@@ -152,7 +154,7 @@ def _read_exr(path: Path, kind: str) -> np.ndarray:
             if all(n in ch for n in names):
                 return np.stack([ch[n] for n in names], -1).astype(np.float32)
         raise IdnError(f"EXR normal map needs channels X,Y,Z or R,G,B; has {sorted(ch)}", path)
-    for name in (("Z", "Y", "R") if kind == "depth" else ("Y", "Z", "R")):
+    for name in ("Z", "Y", "R") if kind == "depth" else ("Y", "Z", "R"):
         if name in ch:
             return ch[name].astype(np.float32)
     if len(ch) == 1:
@@ -161,6 +163,7 @@ def _read_exr(path: Path, kind: str) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------- PNG
+
 
 def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_missing: bool = False) -> bytes:
     if kind == "depth":
@@ -171,8 +174,11 @@ def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_mi
             d = np.where(d > _U16 + 0.5, 0.0, d)
         top = float(d.max(initial=0.0))
         if top > _U16 + 0.5:
-            raise IdnError(f"depth up to {top / depth_scale:.4g} does not fit a 16-bit png at depth_scale "
-                           f"{depth_scale:g} (max {_U16 / depth_scale:.4g}); lower depth_scale or use .exr/.npy", path)
+            raise IdnError(
+                f"depth up to {top / depth_scale:.4g} does not fit a 16-bit png at depth_scale "
+                f"{depth_scale:g} (max {_U16 / depth_scale:.4g}); lower depth_scale or use .exr/.npy",
+                path,
+            )
         img = np.rint(d).astype(np.uint16)
     elif kind == "confidence":
         c = np.clip(np.where(np.isfinite(a), a, 0.0), 0.0, 1.0)
@@ -182,8 +188,11 @@ def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_mi
         img = np.rint((n + 1.0) * 0.5 * _U16).astype(np.uint16)[..., ::-1]  # cv2 writes BGR
     # lossless at any setting; Huffman-only measured fastest and smallest on 16-bit maps (the LZ77
     # matches of deflate find little in noisy low bytes): a 640x480 normal map 57 -> 34 ms
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY,
-                                                              cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY])
+    ok, buf = cv2.imencode(
+        ".png",
+        np.ascontiguousarray(img),
+        [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY],
+    )
     if not ok:
         raise IdnError("PNG encoding failed", path)
     return buf.tobytes()
@@ -213,8 +222,15 @@ def _read_png(path: Path, kind: str, depth_scale: float) -> np.ndarray:
 
 # ------------------------------------------------------------------------------------- public
 
-def save_map(path: str | Path, array: np.ndarray, *, kind: str = "depth", depth_scale: float = 1000.0,
-             png_far_missing: bool = False) -> None:
+
+def save_map(
+    path: str | Path,
+    array: np.ndarray,
+    *,
+    kind: str = "depth",
+    depth_scale: float = 1000.0,
+    png_far_missing: bool = False,
+) -> None:
     """Write a depth / normal / confidence map in the format given by the suffix, atomically.
 
     Args:

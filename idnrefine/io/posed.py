@@ -65,8 +65,10 @@ TUM_DEPTH_SCALE = 5000.0
 TUM_MAX_DT = 0.02
 MM = 1000.0
 
-_LOOKED_FOR = ("cameras.json (idn), images/ + poses.txt + K.txt (deepvideomvs), "
-               "color/ + pose/ + intrinsic/ (scannet), rgb.txt + depth.txt + groundtruth.txt (tum)")
+_LOOKED_FOR = (
+    "cameras.json (idn), images/ + poses.txt + K.txt (deepvideomvs), "
+    "color/ + pose/ + intrinsic/ (scannet), rgb.txt + depth.txt + groundtruth.txt (tum)"
+)
 
 
 def detect_layout(folder: str | Path) -> str:
@@ -143,6 +145,7 @@ def _gt(path: Path, hw: tuple[int, int], depth_scale: float) -> np.ndarray:
 
 # -------------------------------------------------------------------------------------- idn
 
+
 def _read_idn(folder: Path, frames) -> Scene:
     cj = folder / "cameras.json"
     if not cj.is_file():
@@ -205,21 +208,31 @@ def write_idn_folder(folder: str | Path, views: Sequence[View], depth_scale: flo
         if not ok:
             raise IdnError("image encoding failed", folder / "images" / name)
         write_bytes_atomic(folder / "images" / name, buf.tobytes())
-        entry = {"name": name, "image": f"images/{name}",
-                 "K": np.asarray(v.K, float).tolist(), "cam_from_world": np.asarray(v.cam_from_world, float).tolist()}
+        entry = {
+            "name": name,
+            "image": f"images/{name}",
+            "K": np.asarray(v.K, float).tolist(),
+            "cam_from_world": np.asarray(v.cam_from_world, float).tolist(),
+        }
         d = v.gt_depth if v.gt_depth is not None else v.depth
         if d is not None:
             rel = f"depth/{Path(name).stem}.png"
             save_map(folder / rel, d, kind="depth", depth_scale=depth_scale)
             entry["depth"] = rel
         frames.append(entry)
-    doc = {"format": "idn", "version": 1, "pose": "cam_from_world (world-to-camera), 4x4 row-major",
-           "depth_scale": float(depth_scale), "frames": frames}
+    doc = {
+        "format": "idn",
+        "version": 1,
+        "pose": "cam_from_world (world-to-camera), 4x4 row-major",
+        "depth_scale": float(depth_scale),
+        "frames": frames,
+    }
     write_text_atomic(folder / "cameras.json", json.dumps(doc, indent=1))
     return folder
 
 
 # ------------------------------------------------------------------------------ deepvideomvs
+
 
 def _read_deepvideomvs(folder: Path, frames) -> Scene:
     paths = _images_in(folder / "images")
@@ -231,15 +244,19 @@ def _read_deepvideomvs(folder: Path, frames) -> Scene:
     except ValueError as e:
         raise IdnError(f"cannot parse numbers: {e}", folder / "poses.txt") from None
     if poses.shape != (len(paths), 16):
-        raise IdnError(f"expected {len(paths)} lines of 16 numbers (one per image), found {poses.shape[0]} "
-                       f"lines of {poses.shape[1] if poses.ndim == 2 else '?'}", folder / "poses.txt")
+        raise IdnError(
+            f"expected {len(paths)} lines of 16 numbers (one per image), found {poses.shape[0]} "
+            f"lines of {poses.shape[1] if poses.ndim == 2 else '?'}",
+            folder / "poses.txt",
+        )
     names = [p.name for p in paths]
     views = []
     for i in _select(names, frames, folder):
         img = read_image(paths[i])
         T = _pose_c2w(poses[i].reshape(4, 4), folder / "poses.txt")
-        v = View(name=names[i], image=img, K=K.copy(), cam_from_world=T,
-                 image_path=paths[i], meta={"layout": "deepvideomvs"})
+        v = View(
+            name=names[i], image=img, K=K.copy(), cam_from_world=T, image_path=paths[i], meta={"layout": "deepvideomvs"}
+        )
         dp = folder / "depth" / f"{paths[i].stem}.png"
         if dp.is_file():
             v.gt_depth = _gt(dp, img.shape[:2], MM)
@@ -248,6 +265,7 @@ def _read_deepvideomvs(folder: Path, frames) -> Scene:
 
 
 # ----------------------------------------------------------------------------------- scannet
+
 
 def _read_scannet(folder: Path, frames) -> Scene:
     paths = _images_in(folder / "color")
@@ -274,12 +292,22 @@ def _read_scannet(folder: Path, frames) -> Scene:
             if (h, w) != img.shape[:2]:
                 K = scale_intrinsics(Kc, w / img.shape[1], h / img.shape[0])
                 img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
-        views.append(View(name=names[i], image=img, K=K, cam_from_world=_pose_c2w(T, ppath),
-                          image_path=paths[i], gt_depth=gt, meta={"layout": "scannet"}))
+        views.append(
+            View(
+                name=names[i],
+                image=img,
+                K=K,
+                cam_from_world=_pose_c2w(T, ppath),
+                image_path=paths[i],
+                gt_depth=gt,
+                meta={"layout": "scannet"},
+            )
+        )
     return Scene(views=views, root=folder, meta={"layout": "scannet", "depth_scale": MM, "skipped": skipped})
 
 
 # --------------------------------------------------------------------------------------- tum
+
 
 def _tum_list(path: Path, ncols: int) -> tuple[np.ndarray, list[list[str]]]:
     if not path.is_file():
@@ -316,11 +344,20 @@ def _quat_to_R(q: np.ndarray) -> np.ndarray:
     """``(N, 4)`` quaternions ``(qx, qy, qz, qw)`` -> ``(N, 3, 3)`` rotations."""
     q = q / np.linalg.norm(q, axis=1, keepdims=True)
     x, y, z, w = q.T
-    return np.stack([
-        1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w),
-        2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w),
-        2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y),
-    ], -1).reshape(-1, 3, 3)
+    return np.stack(
+        [
+            1 - 2 * (y * y + z * z),
+            2 * (x * y - z * w),
+            2 * (x * z + y * w),
+            2 * (x * y + z * w),
+            1 - 2 * (x * x + z * z),
+            2 * (y * z - x * w),
+            2 * (x * z - y * w),
+            2 * (y * z + x * w),
+            1 - 2 * (x * x + y * y),
+        ],
+        -1,
+    ).reshape(-1, 3, 3)
 
 
 def tum_intrinsics(folder: Path) -> np.ndarray:
@@ -358,8 +395,14 @@ def _read_tum(folder: Path, frames) -> Scene:
         c2w[:3, 3] = p[:3]
         ipath = folder / rgb[i][0]
         img = read_image(ipath)
-        v = View(name=names[k], image=img, K=K.copy(), cam_from_world=np.linalg.inv(c2w), image_path=ipath,
-                 meta={"layout": "tum", "timestamp": float(t_rgb[i])})
+        v = View(
+            name=names[k],
+            image=img,
+            K=K.copy(),
+            cam_from_world=np.linalg.inv(c2w),
+            image_path=ipath,
+            meta={"layout": "tum", "timestamp": float(t_rgb[i])},
+        )
         v.gt_depth = _gt(folder / dep[jd[i]][0], img.shape[:2], TUM_DEPTH_SCALE)
         views.append(v)
     skipped = [Path(rgb[i][0]).name for i in np.flatnonzero(~ok)]

@@ -85,10 +85,17 @@ def strip_range(depth: np.ndarray | None, input_depth: np.ndarray | None) -> tup
     return depth_range(depth) or depth_range(input_depth) or (0.0, 1.0)
 
 
-def preview_strip(image: np.ndarray | None, input_depth: np.ndarray | None, depth: np.ndarray,
-                  normal: np.ndarray, confidence: np.ndarray, *, max_width: int | None = None,
-                  coloured: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
-                  rng: tuple[float, float] | None = None) -> np.ndarray:
+def preview_strip(
+    image: np.ndarray | None,
+    input_depth: np.ndarray | None,
+    depth: np.ndarray,
+    normal: np.ndarray,
+    confidence: np.ndarray,
+    *,
+    max_width: int | None = None,
+    coloured: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
+    rng: tuple[float, float] | None = None,
+) -> np.ndarray:
     """``image | input depth | depth | normal | confidence`` -> ``(H, 5W, 3)`` uint8.
 
     Both depths use the same range (:func:`strip_range`, or ``rng`` where the caller has it). A
@@ -125,8 +132,7 @@ def _visible(panel: np.ndarray, depth: np.ndarray) -> np.ndarray:
         return panel
     grown = cv2.dilate(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     # each dot takes the colour of its nearest point
-    idx = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 3,
-                                          labelType=cv2.DIST_LABEL_PIXEL)[1]
+    idx = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)[1]
     ys, xs = np.nonzero(valid)
     lut = np.zeros((idx.max() + 1, 3), np.uint8)
     lut[idx[ys, xs]] = panel[ys, xs]

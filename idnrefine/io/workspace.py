@@ -37,23 +37,30 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
 
 from idnrefine.errors import IdnError
+from idnrefine.geometry import camera_to_world, project_world, unproject_pixels
 from idnrefine.io import colmap_dense
 from idnrefine.io.atomic import write_bytes_atomic, write_text_atomic
 from idnrefine.io.colmap import _model_views, read_normal_map
 from idnrefine.io.maps import check_shape, clean, save_map
-from idnrefine.io.preview import (colorize_confidence, colorize_depth, colorize_normal, preview_strip, save_png,
-                                  strip_range, STRIP_MAX_WIDTH)
-from idnrefine.geometry import camera_to_world, project_world, unproject_pixels
+from idnrefine.io.preview import (
+    STRIP_MAX_WIDTH,
+    colorize_confidence,
+    colorize_depth,
+    colorize_normal,
+    preview_strip,
+    save_png,
+    strip_range,
+)
+from idnrefine.options import MAP_FORMATS
 from idnrefine.records import Scene
 
-from idnrefine.options import MAP_FORMATS
 _KIND_SUFFIX = {"png": ".png", "exr": ".exr", "npy": ".npy", "pfm": ".pfm"}
 
 
@@ -67,8 +74,9 @@ def _json_default(o):
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
-def points_from_depth(scene: Scene, max_per_view: int = 1000, rel_tol: float = 0.05
-                      ) -> tuple[np.ndarray | None, list[np.ndarray | None]]:
+def points_from_depth(
+    scene: Scene, max_per_view: int = 1000, rel_tol: float = 0.05
+) -> tuple[np.ndarray | None, list[np.ndarray | None]]:
     """Sparse world points made from the views' ``depth`` (never ``gt_depth``: ground truth must
     not leak into an output).
 
@@ -87,7 +95,7 @@ def points_from_depth(scene: Scene, max_per_view: int = 1000, rel_tol: float = 0
             continue
         h, w = d.shape
         step = max(1, int(np.ceil(np.sqrt(h * w / max(max_per_view, 1)))))
-        vv, uu = np.mgrid[step // 2:h:step, step // 2:w:step]
+        vv, uu = np.mgrid[step // 2 : h : step, step // 2 : w : step]
         z = np.asarray(d, np.float64)[vv, uu]
         ok = np.isfinite(z) & (z > 0)
         Pc = unproject_pixels(uu[ok], vv[ok], z[ok], v.K)
@@ -95,7 +103,7 @@ def points_from_depth(scene: Scene, max_per_view: int = 1000, rel_tol: float = 0
     if not chunks:
         return None, [None] * len(scene.views)
     pts = np.concatenate(chunks)
-    ids = []
+    ids: list[np.ndarray | None] = []
     for v in scene.views:
         uv, z = project_world(pts, v.K, v.cam_from_world)
         front = z > 1e-9
@@ -149,8 +157,15 @@ class WorkspaceLayout:
     # ----------------------------------------------------------------- reading back its own files
     def is_done(self, name: str) -> bool:
         """True when all maps of the view and its preview strip (written last) exist."""
-        return all(p.is_file() for p in (self.depth_path(name), self.normal_path(name),
-                                         self.confidence_path(name), self.preview_path(name)))
+        return all(
+            p.is_file()
+            for p in (
+                self.depth_path(name),
+                self.normal_path(name),
+                self.confidence_path(name),
+                self.preview_path(name),
+            )
+        )
 
     def read_depth_scale(self) -> float | None:
         """The PNG depth scale stated in ``maps/format.json``, or None (absent or unreadable)."""
@@ -203,7 +218,7 @@ class OutputWorkspace(WorkspaceLayout):
         path = self.prediction_path(name)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
-                np.savez_compressed(f, **arrays)
+                np.savez_compressed(f, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as bool
         return path
 
     # --------------------------------------------------------------------------- scene
@@ -261,8 +276,13 @@ class OutputWorkspace(WorkspaceLayout):
             if key not in cam_ids:
                 cid = len(cam_ids) + 1
                 cam_ids[key] = cid
-                cam = pycolmap.Camera(camera_id=cid, model="PINHOLE", width=v.width, height=v.height,
-                                      params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]])
+                cam = pycolmap.Camera(
+                    camera_id=cid,
+                    model="PINHOLE",
+                    width=v.width,
+                    height=v.height,
+                    params=[K[0, 0], K[1, 1], K[0, 2], K[1, 2]],
+                )
                 rec.add_camera_with_trivial_rig(cam)
             kp = np.zeros((0, 2))
             ids = np.zeros(0, np.int64)
@@ -289,6 +309,7 @@ class OutputWorkspace(WorkspaceLayout):
                 track = pycolmap.Track()
                 for iid, k, _ in arr[s:e]:
                     track.add_element(int(iid), int(k))
+                assert points is not None  # observations exist only where points do
                 pid = rec.add_point3D(np.asarray(points[p], np.float64), track)
                 if errs is not None and np.isfinite(errs[p]):
                     rec.points3D[pid].error = float(errs[p])
@@ -325,9 +346,17 @@ class OutputWorkspace(WorkspaceLayout):
         return pycolmap.Reconstruction(str(self.root / "sparse")).num_points3D()
 
     # --------------------------------------------------------------------------- views
-    def write_view(self, name: str, depth: np.ndarray, normal: np.ndarray, confidence: np.ndarray, *,
-                   formats: Sequence[str] = ("png",), input_depth: np.ndarray | None = None,
-                   image: np.ndarray | None = None) -> dict:
+    def write_view(
+        self,
+        name: str,
+        depth: np.ndarray,
+        normal: np.ndarray,
+        confidence: np.ndarray,
+        *,
+        formats: Sequence[str] = ("png",),
+        input_depth: np.ndarray | None = None,
+        image: np.ndarray | None = None,
+    ) -> dict:
         """Write one view's refined maps, extras and previews, each file atomically.
 
         Args:
@@ -343,8 +372,12 @@ class OutputWorkspace(WorkspaceLayout):
             "preview_confidence", "<kind>_<fmt>"...: Path}``. When the view is done and
             ``overwrite`` is False nothing is written and the existing core paths are returned.
         """
-        paths = {"depth": self.depth_path(name), "normal": self.normal_path(name),
-                 "confidence": self.confidence_path(name), "preview": self.preview_path(name)}
+        paths = {
+            "depth": self.depth_path(name),
+            "normal": self.normal_path(name),
+            "confidence": self.confidence_path(name),
+            "preview": self.preview_path(name),
+        }
         if not self.overwrite and self.is_done(name):
             return paths
         bad = [f for f in formats if f not in MAP_FORMATS]
@@ -374,23 +407,32 @@ class OutputWorkspace(WorkspaceLayout):
         colmap_dense.write_array(paths["depth"], d)
         colmap_dense.write_array(paths["normal"], n)
         colmap_dense.write_array(paths["confidence"], c)
-        save_png(paths["preview"], preview_strip(image, input_depth, d, n, c, max_width=STRIP_MAX_WIDTH,
-                                                   coloured=coloured, rng=rng))
+        save_png(
+            paths["preview"],
+            preview_strip(image, input_depth, d, n, c, max_width=STRIP_MAX_WIDTH, coloured=coloured, rng=rng),
+        )
         return paths
 
     def _write_format_note(self) -> None:
         note = self.format_note_path()
-        text = json.dumps({"depth_scale": self.depth_scale,
-                           "depth_png": "metres = value / depth_scale, 0 = missing (also where the depth exceeds "
-                                        "65535 / depth_scale: the .bin map keeps it)",
-                           "confidence_png": "value / 65535", "normal_png": "n = value / 65535 * 2 - 1"}, indent=1)
+        text = json.dumps(
+            {
+                "depth_scale": self.depth_scale,
+                "depth_png": "metres = value / depth_scale, 0 = missing (also where the depth exceeds "
+                "65535 / depth_scale: the .bin map keeps it)",
+                "confidence_png": "value / 65535",
+                "normal_png": "n = value / 65535 * 2 - 1",
+            },
+            indent=1,
+        )
         if not note.is_file() or note.read_text() != text:
             write_text_atomic(note, text)
 
     def write_summary(self, summary: dict) -> Path:
         """Write ``summary.json`` atomically (numpy scalars/arrays and Paths are converted)."""
-        return write_text_atomic(self.summary_path(),
-                                 json.dumps(summary, indent=1, default=_json_default, sort_keys=True))
+        return write_text_atomic(
+            self.summary_path(), json.dumps(summary, indent=1, default=_json_default, sort_keys=True)
+        )
 
 
 def read_output_workspace(root: str | Path, images: Sequence[str] | None = None) -> Scene:

@@ -17,11 +17,21 @@ from __future__ import annotations
 import importlib
 
 _EXPORTS = {
-    "plan_views": "stage", "predict_view": "stage", "prediction_view": "stage", "read_mvs_input": "stage",
-    "plane_sweep": "planesweep", "PlaneSweepConfig": "planesweep", "SweepStage": "planesweep",
-    "PlaneSweepPredictor": "predictor", "Prediction": "prediction", "load_predictor": "predictor",
-    "NetworkPredictor": "network", "IDNMVSNet": "network", "NetworkConfig": "network",
-    "select_sources": "views", "auto_depth_range": "depth_range",
+    "plan_views": "stage",
+    "predict_view": "stage",
+    "prediction_view": "stage",
+    "read_mvs_input": "stage",
+    "plane_sweep": "planesweep",
+    "PlaneSweepConfig": "planesweep",
+    "SweepStage": "planesweep",
+    "PlaneSweepPredictor": "predictor",
+    "Prediction": "prediction",
+    "load_predictor": "predictor",
+    "NetworkPredictor": "network",
+    "IDNMVSNet": "network",
+    "NetworkConfig": "network",
+    "select_sources": "views",
+    "auto_depth_range": "depth_range",
 }
 
 __all__ = sorted(_EXPORTS)

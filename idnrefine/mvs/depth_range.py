@@ -56,8 +56,9 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
 
 
-def triangulate_depths(target: View, source: View, max_features: int = 2000,
-                       max_epipolar_px: float = 2.0) -> np.ndarray:
+def triangulate_depths(
+    target: View, source: View, max_features: int = 2000, max_epipolar_px: float = 2.0
+) -> np.ndarray:
     """Rule 3: depths (in the target camera) of SIFT matches triangulated with the known poses.
 
     Returns:
@@ -130,7 +131,7 @@ def range_candidates(target: View, views: list[View], num: int = 2, max_axis_ang
     dist = np.linalg.norm(c - target.center, axis=1)
     axis = lambda v: v.world_from_cam[:3, 2]  # noqa: E731
     cos = np.array([float(axis(v) @ axis(target)) for v in others])
-    spacing = float(np.median(np.sort(dist)[:max(1, min(5, len(dist)))]))
+    spacing = float(np.median(np.sort(dist)[: max(1, min(5, len(dist)))]))
     ok = (cos >= np.cos(np.deg2rad(max_axis_angle_deg))) & (dist >= 0.25 * spacing) & (dist > 0)
     order = [i for i in np.argsort(dist) if ok[i]]
     return [others[i] for i in order[:num]]

@@ -55,11 +55,11 @@ class NetworkConfig:
     normal_channels: int = 16
 
     @classmethod
-    def small(cls) -> "NetworkConfig":
+    def small(cls) -> NetworkConfig:
         return cls()
 
     @classmethod
-    def full(cls) -> "NetworkConfig":
+    def full(cls) -> NetworkConfig:
         return cls(features=32, groups=8, channels3d=16, planes=96, normal_channels=32)
 
 
@@ -77,8 +77,15 @@ class FeatureNet(nn.Module):
     def __init__(self, out: int) -> None:
         super().__init__()
         c = max(out // 2, 8)
-        self.net = nn.Sequential(_conv(3, c), _conv(c, c), _conv(c, 2 * c, 2), _conv(2 * c, 2 * c),
-                                 _conv(2 * c, 2 * c, 2), _conv(2 * c, 2 * c), nn.Conv2d(2 * c, out, 3, 1, 1))
+        self.net = nn.Sequential(
+            _conv(3, c),
+            _conv(c, c),
+            _conv(c, 2 * c, 2),
+            _conv(2 * c, 2 * c),
+            _conv(2 * c, 2 * c, 2),
+            _conv(2 * c, 2 * c),
+            nn.Conv2d(2 * c, out, 3, 1, 1),
+        )
 
     def forward(self, image: Tensor) -> Tensor:
         return self.net(image / 127.5 - 1.0)
@@ -92,10 +99,16 @@ class CostRegNet(nn.Module):
         self.c0 = _conv3d(cin, c)
         self.c1 = nn.Sequential(_conv3d(c, 2 * c, 2), _conv3d(2 * c, 2 * c))
         self.c2 = nn.Sequential(_conv3d(2 * c, 4 * c, 2), _conv3d(4 * c, 4 * c))
-        self.u1 = nn.Sequential(nn.ConvTranspose3d(4 * c, 2 * c, 3, 2, 1, output_padding=1, bias=False),
-                                nn.BatchNorm3d(2 * c), nn.ReLU(inplace=True))
-        self.u0 = nn.Sequential(nn.ConvTranspose3d(2 * c, c, 3, 2, 1, output_padding=1, bias=False),
-                                nn.BatchNorm3d(c), nn.ReLU(inplace=True))
+        self.u1 = nn.Sequential(
+            nn.ConvTranspose3d(4 * c, 2 * c, 3, 2, 1, output_padding=1, bias=False),
+            nn.BatchNorm3d(2 * c),
+            nn.ReLU(inplace=True),
+        )
+        self.u0 = nn.Sequential(
+            nn.ConvTranspose3d(2 * c, c, 3, 2, 1, output_padding=1, bias=False),
+            nn.BatchNorm3d(c),
+            nn.ReLU(inplace=True),
+        )
         self.out = nn.Conv3d(c, 1, 3, 1, 1)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
@@ -144,8 +157,17 @@ class IDNMVSNet(nn.Module):
         self.conf_d = nn.Sequential(_conv(4 + config.features, 16), nn.Conv2d(16, 1, 3, 1, 1))
         self.conf_n = nn.Sequential(_conv(cn + 4, 16), nn.Conv2d(16, 1, 3, 1, 1))
 
-    def forward(self, image: Tensor, sources: Tensor, K: Tensor, K_src: Tensor, src_from_tgt: Tensor,
-                depth_min: float, depth_max: float, planes: int | None = None) -> NetworkOutput:
+    def forward(
+        self,
+        image: Tensor,
+        sources: Tensor,
+        K: Tensor,
+        K_src: Tensor,
+        src_from_tgt: Tensor,
+        depth_min: float,
+        depth_max: float,
+        planes: int | None = None,
+    ) -> NetworkOutput:
         """Args: ``image (B,3,H,W)`` RGB 0-255, ``sources (B,S,3,H,W)``, ``K (B,3,3)``,
         ``K_src (B,S,3,3)``, ``src_from_tgt (B,S,4,4)``; planes overrides the config's count."""
         b, s = sources.shape[:2]
@@ -201,13 +223,30 @@ class IDNMVSNet(nn.Module):
         return NetworkOutput(depth, normal, up(c_d).clamp(0, 1), up(c_n).clamp(0, 1), prob)
 
 
-def save_checkpoint(path: str | Path, model: IDNMVSNet, *, optimizer=None, step: int = 0, stage: int = 1,
-                    train_config: dict | None = None, history: list | None = None) -> Path:
+def save_checkpoint(
+    path: str | Path,
+    model: IDNMVSNet,
+    *,
+    optimizer=None,
+    step: int = 0,
+    stage: int = 1,
+    train_config: dict | None = None,
+    history: list | None = None,
+) -> Path:
     """Write a checkpoint (weights, network config, training config, optimiser, history) atomically."""
     from idnrefine.io.atomic import atomic_path
-    state = {"format": "idnrefine-mvs", "version": 1, "network": dataclasses.asdict(model.config),
-             "model": model.state_dict(), "step": step, "stage": stage, "train_config": train_config or {},
-             "history": history or [], "optimizer": None if optimizer is None else optimizer.state_dict()}
+
+    state = {
+        "format": "idnrefine-mvs",
+        "version": 1,
+        "network": dataclasses.asdict(model.config),
+        "model": model.state_dict(),
+        "step": step,
+        "stage": stage,
+        "train_config": train_config or {},
+        "history": history or [],
+        "optimizer": None if optimizer is None else optimizer.state_dict(),
+    }
     with atomic_path(path) as tmp:
         torch.save(state, tmp)
     return Path(path)
@@ -216,6 +255,7 @@ def save_checkpoint(path: str | Path, model: IDNMVSNet, *, optimizer=None, step:
 def load_checkpoint(path: str | Path, device="cpu") -> tuple[IDNMVSNet, dict]:
     """The model (eval mode) and the raw checkpoint dict; IdnError if unreadable."""
     from idnrefine.errors import IdnError
+
     path = Path(path)
     if not path.is_file():
         raise IdnError("weights file not found", path)
@@ -223,8 +263,11 @@ def load_checkpoint(path: str | Path, device="cpu") -> tuple[IDNMVSNet, dict]:
         # weights_only: a downloaded checkpoint must not run code; ours holds only dicts, lists, tensors
         state = torch.load(path, map_location=device, weights_only=True)
     except pickle.UnpicklingError:
-        raise IdnError("refused: the checkpoint holds Python objects beyond tensors and plain containers "
-                       "(it could run code); only idnrefine checkpoints are loaded", path) from None
+        raise IdnError(
+            "refused: the checkpoint holds Python objects beyond tensors and plain containers "
+            "(it could run code); only idnrefine checkpoints are loaded",
+            path,
+        ) from None
     except Exception as exc:  # torch raises many kinds for a corrupt file
         raise IdnError(f"cannot read weights ({type(exc).__name__})", path) from None
     if not isinstance(state, dict) or state.get("format") != "idnrefine-mvs":
@@ -251,14 +294,30 @@ class NetworkPredictor:
         self.num_planes = num_planes
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path, *, device="cpu", num_planes: int | None = None) -> "NetworkPredictor":
+    def from_checkpoint(cls, path: str | Path, *, device="cpu", num_planes: int | None = None) -> NetworkPredictor:
         model, _ = load_checkpoint(path, device)
         return cls(model, device, num_planes)
 
     @torch.no_grad()
-    def __call__(self, image: Tensor, sources: Tensor, K: Tensor, K_src: Tensor, src_from_tgt: Tensor,
-                 depth_min: float, depth_max: float) -> Prediction:
+    def __call__(
+        self,
+        image: Tensor,
+        sources: Tensor,
+        K: Tensor,
+        K_src: Tensor,
+        src_from_tgt: Tensor,
+        depth_min: float,
+        depth_max: float,
+    ) -> Prediction:
         dev = self.device
-        out = self.model(image.to(dev), sources.to(dev), K.to(dev), K_src.to(dev), src_from_tgt.to(dev),
-                         depth_min, depth_max, self.num_planes)
+        out = self.model(
+            image.to(dev),
+            sources.to(dev),
+            K.to(dev),
+            K_src.to(dev),
+            src_from_tgt.to(dev),
+            depth_min,
+            depth_max,
+            self.num_planes,
+        )
         return Prediction(out.depth, out.normal, out.confidence, out.confidence_normal)

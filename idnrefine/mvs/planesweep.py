@@ -140,8 +140,7 @@ def guided_filter(guide: Tensor, src: Tensor, radius: int, eps: float) -> Tensor
     return box_filter(a, radius) * guide + box_filter(b, radius)
 
 
-def inverse_depth_planes(depth_min: float, depth_max: float, n: int, *, device=None,
-                         dtype=torch.float32) -> Tensor:
+def inverse_depth_planes(depth_min: float, depth_max: float, n: int, *, device=None, dtype=torch.float32) -> Tensor:
     """``n`` inverse depths uniformly spaced from ``1/depth_min`` (near) to ``1/depth_max`` (far): ``(n,)``."""
     if not (0 < depth_min < depth_max):
         raise ValueError(f"need 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
@@ -168,8 +167,7 @@ def warp_source(source: Tensor, depth: Tensor, K_t: Tensor, K_s: Tensor, s_from_
     return samples.reshape(b, -1, h, w), inside.reshape(b, d, h, w)
 
 
-def zncc_cost(ref: Tensor, ref_mean: Tensor, ref_var: Tensor, warped: Tensor, radius: int,
-              eps: float = 1e-4) -> Tensor:
+def zncc_cost(ref: Tensor, ref_mean: Tensor, ref_var: Tensor, warped: Tensor, radius: int, eps: float = 1e-4) -> Tensor:
     """ZNCC matching cost ``(1 - ncc) / 2`` in [0, 1] over a ``(2r+1)^2`` window.
 
     Args:
@@ -243,23 +241,31 @@ def semi_global(cost: Tensor, guide: Tensor, p1: float, p2: float, edge: float) 
     Returns:
         ``(B, D, H, W)`` the mean of the four path costs (same scale as ``cost`` plus at most ``p2``).
     """
+
     def penalty(g: Tensor) -> Tensor:  # jump penalty between column x-1 and x of g
         dg = torch.cat([torch.zeros_like(g[..., :1]), (g[..., 1:] - g[..., :-1]).abs()], -1) * 255.0
         return (p2 / (1.0 + dg / edge)).clamp_min(p1)
 
     total = torch.zeros_like(cost)
-    for c, g, back in ((cost, guide, lambda r: r),                                   # left to right
-                       (cost.flip(-1), guide.flip(-1), lambda r: r.flip(-1)),          # right to left
-                       (cost.transpose(-1, -2), guide.transpose(-1, -2),
-                        lambda r: r.transpose(-1, -2)),                                # top to bottom
-                       (cost.transpose(-1, -2).flip(-1), guide.transpose(-1, -2).flip(-1),
-                        lambda r: r.flip(-1).transpose(-1, -2))):                      # bottom to top
+    for c, g, back in (
+        (cost, guide, lambda r: r),  # left to right
+        (cost.flip(-1), guide.flip(-1), lambda r: r.flip(-1)),  # right to left
+        (cost.transpose(-1, -2), guide.transpose(-1, -2), lambda r: r.transpose(-1, -2)),  # top to bottom
+        (cost.transpose(-1, -2).flip(-1), guide.transpose(-1, -2).flip(-1), lambda r: r.flip(-1).transpose(-1, -2)),
+    ):  # bottom to top
         total += back(_sgm_scan(c.contiguous(), p1, penalty(g)))
     return total / 4.0
 
 
-def sweep_volume(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_from_t: Tensor,
-                 inv_depth: Tensor, config: PlaneSweepConfig) -> tuple[Tensor, Tensor]:
+def sweep_volume(
+    image_t: Tensor,
+    sources: Tensor,
+    K_t: Tensor,
+    K_s: Tensor,
+    s_from_t: Tensor,
+    inv_depth: Tensor,
+    config: PlaneSweepConfig,
+) -> tuple[Tensor, Tensor]:
     """Aggregated, guided-filtered cost volume over per-pixel inverse-depth hypotheses.
 
     Args:
@@ -278,7 +284,7 @@ def sweep_volume(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_f
     src_gray = [to_gray(sources[:, j]) for j in range(s)]
     out_cost, out_n = [], []
     for start in range(0, inv_depth.shape[1], config.chunk):
-        depth = 1.0 / inv_depth[:, start:start + config.chunk]
+        depth = 1.0 / inv_depth[:, start : start + config.chunk]
         costs, valids = [], []
         for j in range(s):
             warped, inside = warp_source(src_gray[j], depth, K_t, K_s[:, j], s_from_t[:, j])
@@ -310,8 +316,9 @@ def winner_take_all(cost: Tensor, inv_depth: Tensor) -> tuple[Tensor, Tensor, Te
     denom = c0 - 2 * best_cost + c2
     # a parabola only where both neighbours exist and the winner is a strict local minimum
     ok = (idx > 0) & (idx < d - 1) & (denom > 1e-9)
-    offset = torch.where(ok, 0.5 * (c0 - c2) / torch.where(ok, denom, torch.ones_like(denom)),
-                         torch.zeros_like(denom)).clamp(-0.5, 0.5)
+    offset = torch.where(
+        ok, 0.5 * (c0 - c2) / torch.where(ok, denom, torch.ones_like(denom)), torch.zeros_like(denom)
+    ).clamp(-0.5, 0.5)
     step = (inv_depth[:, -1:] - inv_depth[:, :1]) / max(d - 1, 1)
     inv = inv_depth.gather(1, idx) + offset * step
     return inv, idx, best_cost
@@ -330,8 +337,16 @@ def cost_confidence(cost: Tensor, idx: Tensor, tau: float, band: int) -> Tensor:
     return (prob * near).sum(1, keepdim=True).clamp(0, 1)
 
 
-def plane_sweep(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_from_t: Tensor,
-                depth_min: float, depth_max: float, config: PlaneSweepConfig | None = None) -> PlaneSweepResult:
+def plane_sweep(
+    image_t: Tensor,
+    sources: Tensor,
+    K_t: Tensor,
+    K_s: Tensor,
+    s_from_t: Tensor,
+    depth_min: float,
+    depth_max: float,
+    config: PlaneSweepConfig | None = None,
+) -> PlaneSweepResult:
     """Coarse-to-fine plane-sweep stereo for one target and its source views.
 
     Args:
@@ -359,8 +374,9 @@ def plane_sweep(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_fr
             src = F.interpolate(sources.flatten(0, 1), (sh_s, sw_s), mode="area").view(b, -1, 3, sh_s, sw_s)
             ks = geometry.scale_intrinsics(K_s.flatten(0, 1), sw_s / ws, sh_s / hs).view(b, -1, 3, 3)
         if inv is None:
-            planes = inverse_depth_planes(depth_min, depth_max, stage.planes, device=image_t.device,
-                                          dtype=image_t.dtype)
+            planes = inverse_depth_planes(
+                depth_min, depth_max, stage.planes, device=image_t.device, dtype=image_t.dtype
+            )
             hyp = planes.view(1, -1, 1, 1).expand(b, -1, sh, sw)
             prev_step = float(planes[0] - planes[1])
         else:
@@ -383,8 +399,10 @@ def plane_sweep(image_t: Tensor, sources: Tensor, K_t: Tensor, K_s: Tensor, s_fr
         else:
             # the fine band is narrow: its curve says little about ambiguity at large, so the
             # coarse confidence (upsampled) is combined with the fine one
-            conf = F.interpolate(conf, (sh, sw), mode="bilinear", align_corners=False) * \
-                cost_confidence(cost, idx, config.tau, config.band).sqrt()
+            conf = (
+                F.interpolate(conf, (sh, sw), mode="bilinear", align_corners=False)
+                * cost_confidence(cost, idx, config.tau, config.band).sqrt()
+            )
         seen = n_valid.gather(1, idx) > 0
     assert inv is not None, "PlaneSweepConfig.stages is empty"
     if inv.shape[-2:] != (h, w):

@@ -35,8 +35,16 @@ class Predictor(Protocol):
 
     name: str
 
-    def __call__(self, image: Tensor, sources: Tensor, K: Tensor, K_src: Tensor, src_from_tgt: Tensor,
-                 depth_min: float, depth_max: float) -> Prediction:
+    def __call__(
+        self,
+        image: Tensor,
+        sources: Tensor,
+        K: Tensor,
+        K_src: Tensor,
+        src_from_tgt: Tensor,
+        depth_min: float,
+        depth_max: float,
+    ) -> Prediction:
         """Args: ``image (B,3,H,W)`` RGB 0-255, ``sources (B,S,3,H,W)``, ``K (B,3,3)``,
         ``K_src (B,S,3,3)``, ``src_from_tgt (B,S,4,4)``, the depth range."""
         ...

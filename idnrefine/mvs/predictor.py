@@ -29,15 +29,24 @@ class PlaneSweepPredictor:
         self.config = config or PlaneSweepConfig()
 
     @torch.no_grad()
-    def __call__(self, image: Tensor, sources: Tensor, K: Tensor, K_src: Tensor, src_from_tgt: Tensor,
-                 depth_min: float, depth_max: float) -> Prediction:
+    def __call__(
+        self,
+        image: Tensor,
+        sources: Tensor,
+        K: Tensor,
+        K_src: Tensor,
+        src_from_tgt: Tensor,
+        depth_min: float,
+        depth_max: float,
+    ) -> Prediction:
         r = plane_sweep(image, sources, K, K_src, src_from_tgt, depth_min, depth_max, self.config)
         normal, conf_n = fitted_normals(r.depth, r.confidence, K)
         return Prediction(r.depth, normal, r.confidence, conf_n)
 
 
-def load_predictor(options: MvsOptions | str | Path | None = None, *, device: str | torch.device = "cpu",
-                   num_planes: int | None = None) -> Predictor:
+def load_predictor(
+    options: MvsOptions | str | Path | None = None, *, device: str | torch.device = "cpu", num_planes: int | None = None
+) -> Predictor:
     """The predictor that :class:`~idnrefine.options.MvsOptions` asks for.
 
     ``predictor="auto"`` is the shipped network checkpoint when one is shipped in

@@ -15,8 +15,8 @@ The per-view runner (``idnrefine.pipeline``) calls, for a set of targets:
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 import torch
@@ -36,8 +36,7 @@ def _noop(stage: str, done: int, total: int) -> None:
     pass
 
 
-def view_tensors(target: View, sources: Sequence[View], device: str | torch.device = "cpu"
-                 ) -> tuple[torch.Tensor, ...]:
+def view_tensors(target: View, sources: Sequence[View], device: str | torch.device = "cpu") -> tuple[torch.Tensor, ...]:
     """Batched tensors of a target and its sources (sources resized to the target's size).
 
     Returns:
@@ -51,12 +50,23 @@ def view_tensors(target: View, sources: Sequence[View], device: str | torch.devi
         imgs.append(map_tensor(img, device)[0])
         Ks.append(matrix_tensor(K, device)[0])
         Ts.append(matrix_tensor(s.cam_from_world @ np.linalg.inv(target.cam_from_world), device)[0])
-    return (map_tensor(target.image, device), torch.stack(imgs)[None], matrix_tensor(target.K, device),
-            torch.stack(Ks)[None], torch.stack(Ts)[None])
+    return (
+        map_tensor(target.image, device),
+        torch.stack(imgs)[None],
+        matrix_tensor(target.K, device),
+        torch.stack(Ks)[None],
+        torch.stack(Ts)[None],
+    )
 
 
-def predict_view(target: View, sources: Sequence[View], predictor: Predictor, depth_range: tuple[float, float],
-                 *, device: str | torch.device = "cpu") -> dict[str, np.ndarray]:
+def predict_view(
+    target: View,
+    sources: Sequence[View],
+    predictor: Predictor,
+    depth_range: tuple[float, float],
+    *,
+    device: str | torch.device = "cpu",
+) -> dict[str, np.ndarray]:
     """Initial geometry of one target from its source views.
 
     Returns:
@@ -67,16 +77,24 @@ def predict_view(target: View, sources: Sequence[View], predictor: Predictor, de
     img, src, K, Ks, T = view_tensors(target, sources, device)
     with torch.no_grad():
         p: Prediction = predictor(img, src, K, Ks, T, float(depth_range[0]), float(depth_range[1]))
-    return {"depth": p.depth[0, 0].cpu().numpy(), "normal": p.normal[0].permute(1, 2, 0).cpu().numpy(),
-            "confidence": p.confidence[0, 0].cpu().numpy(),
-            "confidence_normal": p.confidence_normal[0, 0].cpu().numpy()}
+    return {
+        "depth": p.depth[0, 0].cpu().numpy(),
+        "normal": p.normal[0].permute(1, 2, 0).cpu().numpy(),
+        "confidence": p.confidence[0, 0].cpu().numpy(),
+        "confidence_normal": p.confidence_normal[0, 0].cpu().numpy(),
+    }
 
 
 def prediction_view(target: View, initial: dict[str, np.ndarray]) -> View:
     """The target carrying its prediction as input maps (``meta["input"] = "mvs"``), for
     :func:`idnrefine.refine.refine_view` with :data:`~idnrefine.options.MVS_CONSISTENCY`."""
-    return dataclasses.replace(target, depth=initial["depth"], normal=initial["normal"],
-                               confidence=initial["confidence"], meta={**target.meta, "input": "mvs"})
+    return dataclasses.replace(
+        target,
+        depth=initial["depth"],
+        normal=initial["normal"],
+        confidence=initial["confidence"],
+        meta={**target.meta, "input": "mvs"},
+    )
 
 
 def read_mvs_input(path: str | Path, frames: Sequence[str | int] | None = None, layout: str = "auto") -> Scene:
@@ -98,8 +116,10 @@ def read_mvs_input(path: str | Path, frames: Sequence[str | int] | None = None, 
         is_colmap = layout == "colmap"
     if is_colmap:
         from idnrefine.io.colmap import read_colmap
+
         return read_colmap(path, input="sparse")
     from idnrefine.io.posed import read_posed
+
     return read_posed(path, layout=layout, frames=frames)
 
 
@@ -129,8 +149,15 @@ class ViewPlan:
     consistency: dict[str, list[str]]
 
 
-def plan_views(scene: Scene, targets: Sequence[View], *, matching_views: int, consistency_views: int,
-               depth_range: tuple[float, float] | None = None, progress: Progress | None = None) -> ViewPlan:
+def plan_views(
+    scene: Scene,
+    targets: Sequence[View],
+    *,
+    matching_views: int,
+    consistency_views: int,
+    depth_range: tuple[float, float] | None = None,
+    progress: Progress | None = None,
+) -> ViewPlan:
     """Depth ranges, matching views and consistency views for ``targets``.
 
     ``matching_views`` and ``consistency_views`` are ``MvsOptions.matching_views`` and
@@ -168,9 +195,15 @@ def plan_views(scene: Scene, targets: Sequence[View], *, matching_views: int, co
             hinted = dataclasses.replace(scene, views=[_with_range_hint(v, ranges.get(v.name)) for v in scene.views])
             got = select_source_views(hinted, num=matching_views, names=names)
         else:
-            got = {n: select_sources(by_name[n], scene.views, (ranges[n]["range"][0], ranges[n]["typical"],
-                                                                 ranges[n]["range"][1]), num=matching_views)
-                   for n in names}
+            got = {
+                n: select_sources(
+                    by_name[n],
+                    scene.views,
+                    (ranges[n]["range"][0], ranges[n]["typical"], ranges[n]["range"][1]),
+                    num=matching_views,
+                )
+                for n in names
+            }
         for n in names:
             if not got.get(n):
                 raise IdnError(f"view {n} has no source view that overlaps it with a baseline", scene.root)
@@ -178,7 +211,7 @@ def plan_views(scene: Scene, targets: Sequence[View], *, matching_views: int, co
 
     add_ranges(targets)
     sources = select([v.name for v in targets])
-    consistency = {v.name: sources[v.name][:max(0, consistency_views)] for v in targets}
+    consistency = {v.name: sources[v.name][: max(0, consistency_views)] for v in targets}
     extra = sorted({n for names in consistency.values() for n in names} - set(sources))
     if extra:
         add_ranges([by_name[n] for n in extra])

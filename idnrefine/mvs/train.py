@@ -34,8 +34,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
-from typing import Callable, Iterator
 
 import cv2
 import numpy as np
@@ -44,13 +44,14 @@ import torch.nn.functional as F
 
 from idnrefine import geometry
 from idnrefine.errors import IdnError
-from idnrefine.records import View
 from idnrefine.mvs.network import IDNMVSNet, NetworkConfig, load_checkpoint, save_checkpoint
 from idnrefine.options import LossWeights, TrainData, TrainOptions
+from idnrefine.records import View
 from idnrefine.tensors import resolve_device
 
 Tensor = torch.Tensor
 Progress = Callable[[str, int, int], None]
+
 
 def options_from_mapping(raw: dict) -> TrainOptions:
     """:class:`~idnrefine.options.TrainOptions` from a config mapping (nested ``data``, ``weights``).
@@ -100,6 +101,7 @@ def load_config(path: str | Path | dict | TrainOptions) -> TrainOptions:
         try:
             if path.suffix in (".yaml", ".yml"):
                 import yaml
+
                 raw = yaml.safe_load(text) or {}
             else:
                 raw = json.loads(text)
@@ -151,7 +153,7 @@ def make_sample(target: View, sources: list[View], size: tuple[int, int], rng: n
     triangulated ranges of inference (None where the target has too little ground truth)."""
     img, K, gt = _resize(target, size)
     g = gt[gt > 0] if gt is not None else np.zeros(0)
-    if g.size < 100:
+    if gt is None or g.size < 100:
         return None
     lo, hi = np.percentile(g, [2, 98])
     lo, hi = lo / rng.uniform(1.3, 2.5), hi * rng.uniform(1.1, 2.0)
@@ -167,9 +169,11 @@ def make_sample(target: View, sources: list[View], size: tuple[int, int], rng: n
 def synthetic_samples(size: tuple[int, int], num_sources: int, rng: np.random.Generator) -> Iterator[Sample]:
     """Endless samples from random demo rooms (exact ground truth)."""
     from idnrefine.demo.scene import make_demo_scene
+
     while True:
-        demo = make_demo_scene(int(rng.integers(1 << 30)), num_views=num_sources + 1, width=size[0], height=size[1],
-                               num_points=10)
+        demo = make_demo_scene(
+            int(rng.integers(1 << 30)), num_views=num_sources + 1, width=size[0], height=size[1], num_points=10
+        )
         views = demo.scene.views
         t = int(rng.integers(len(views)))
         others = [v for i, v in enumerate(views) if i != t]
@@ -182,15 +186,18 @@ def synthetic_samples(size: tuple[int, int], num_sources: int, rng: np.random.Ge
 def posed_train_views(folder: str | Path) -> list[View]:
     """The training part of a posed folder: every view but the LAST QUARTER (held back)."""
     from idnrefine.io.posed import read_posed
+
     scene = read_posed(folder)
     n = len(scene.views)
-    return scene.views[:n - n // 4]
+    return scene.views[: n - n // 4]
 
 
-def posed_samples(views: list[View], size: tuple[int, int], num_sources: int,
-                  rng: np.random.Generator) -> Iterator[Sample]:
+def posed_samples(
+    views: list[View], size: tuple[int, int], num_sources: int, rng: np.random.Generator
+) -> Iterator[Sample]:
     """Endless samples from training views with sensor depth; sources by the mvs selector."""
     from idnrefine.mvs.views import select_sources
+
     cache: dict[str, list[str]] = {}
     by = {v.name: v for v in views}
     while True:
@@ -210,12 +217,16 @@ def posed_samples(views: list[View], size: tuple[int, int], num_sources: int,
 def collate(samples: list[Sample], device) -> dict:
     """Batch samples into tensors. All samples in a batch share the first sample's depth range."""
     t = lambda a: torch.as_tensor(np.stack(a), dtype=torch.float32, device=device)  # noqa: E731
-    return {"image": t([s.image for s in samples]).permute(0, 3, 1, 2),
-            "sources": t([s.sources for s in samples]).permute(0, 1, 4, 2, 3),
-            "K": t([s.K for s in samples]), "K_src": t([s.K_src for s in samples]),
-            "src_from_tgt": t([s.src_from_tgt for s in samples]),
-            "gt_depth": t([s.gt_depth for s in samples])[:, None],
-            "depth_min": min(s.depth_min for s in samples), "depth_max": max(s.depth_max for s in samples)}
+    return {
+        "image": t([s.image for s in samples]).permute(0, 3, 1, 2),
+        "sources": t([s.sources for s in samples]).permute(0, 1, 4, 2, 3),
+        "K": t([s.K for s in samples]),
+        "K_src": t([s.K_src for s in samples]),
+        "src_from_tgt": t([s.src_from_tgt for s in samples]),
+        "gt_depth": t([s.gt_depth for s in samples])[:, None],
+        "depth_min": min(s.depth_min for s in samples),
+        "depth_max": max(s.depth_max for s in samples),
+    }
 
 
 # ----------------------------------------------------------------------------------------- losses
@@ -232,7 +243,9 @@ def _masked_mean(x: Tensor, m: Tensor) -> Tensor:
     return (x * m).sum() / m.sum().clamp_min(1.0)
 
 
-def depth_normal_losses(depth: Tensor, normal: Tensor, gt: Tensor, gt_n: Tensor, n_mask: Tensor) -> tuple[Tensor, Tensor]:
+def depth_normal_losses(
+    depth: Tensor, normal: Tensor, gt: Tensor, gt_n: Tensor, n_mask: Tensor
+) -> tuple[Tensor, Tensor]:
     """Smooth-L1 on depth / median(gt) and on the normal vector, over valid ground truth."""
     valid = geometry.valid_depth(gt)
     scale = torch.stack([g[m].median() if m.any() else g.new_tensor(1.0) for g, m in zip(gt, valid)]).view(-1, 1, 1, 1)
@@ -241,8 +254,9 @@ def depth_normal_losses(depth: Tensor, normal: Tensor, gt: Tensor, gt_n: Tensor,
     return ld, ln
 
 
-def gt_confidence(depth: Tensor, normal: Tensor, gt: Tensor, gt_n: Tensor, n_mask: Tensor,
-                  gamma: float) -> tuple[Tensor, Tensor]:
+def gt_confidence(
+    depth: Tensor, normal: Tensor, gt: Tensor, gt_n: Tensor, n_mask: Tensor, gamma: float
+) -> tuple[Tensor, Tensor]:
     """``c_gt = max(0, 1 - γ e)``: relative depth error, angular normal error in radians; 0 without gt."""
     valid = geometry.valid_depth(gt)
     e_d = (depth - gt).abs() / torch.where(valid, gt, torch.ones_like(gt))
@@ -252,24 +266,40 @@ def gt_confidence(depth: Tensor, normal: Tensor, gt: Tensor, gt_n: Tensor, n_mas
     return c_d.detach(), c_n.detach()
 
 
-def training_loss(model: IDNMVSNet, batch: dict, weights: LossWeights, *, stage: int = 1,
-                  solver_iterations: int = TrainOptions.solver_iterations) -> tuple[Tensor, dict[str, float]]:
+def training_loss(
+    model: IDNMVSNet,
+    batch: dict,
+    weights: LossWeights,
+    *,
+    stage: int = 1,
+    solver_iterations: int = TrainOptions.solver_iterations,
+) -> tuple[Tensor, dict[str, float]]:
     """The stage-1 or stage-2 loss of one batch and its parts (floats, for the history)."""
-    out = model(batch["image"], batch["sources"], batch["K"], batch["K_src"], batch["src_from_tgt"],
-                batch["depth_min"], batch["depth_max"])
+    out = model(
+        batch["image"],
+        batch["sources"],
+        batch["K"],
+        batch["K_src"],
+        batch["src_from_tgt"],
+        batch["depth_min"],
+        batch["depth_max"],
+    )
     gt = batch["gt_depth"]
     gt_n, n_mask = gt_normals(gt, batch["K"])
     ld, ln = depth_normal_losses(out.depth, out.normal, gt, gt_n, n_mask)
     c_d, c_n = gt_confidence(out.depth, out.normal, gt, gt_n, n_mask, weights.gamma)
     valid = geometry.valid_depth(gt)
     lcd = _masked_mean(F.binary_cross_entropy(out.confidence.clamp(1e-6, 1 - 1e-6), c_d, reduction="none"), valid)
-    lcn = _masked_mean(F.binary_cross_entropy(out.confidence_normal.clamp(1e-6, 1 - 1e-6), c_n, reduction="none"), n_mask)
+    lcn = _masked_mean(
+        F.binary_cross_entropy(out.confidence_normal.clamp(1e-6, 1 - 1e-6), c_n, reduction="none"), n_mask
+    )
     l1 = weights.w_d * ld + weights.w_n * ln + weights.w_c * (lcd + lcn)
     parts = {"depth": ld.item(), "normal": ln.item(), "conf_depth": lcd.item(), "conf_normal": lcn.item()}
     if stage == 1:
         parts["loss"] = l1.item()
         return l1, parts
     from idnrefine.solver import solve_torch
+
     r = solve_torch(out.depth, out.normal, batch["image"], batch["K"], c_d, c_n, iterations=solver_iterations)
     ld2, ln2 = depth_normal_losses(r.depth, r.normal, gt, gt_n, n_mask)
     lam = weights.lambda_
@@ -284,6 +314,7 @@ def training_loss(model: IDNMVSNet, batch: dict, weights: LossWeights, *, stage:
 def plot_history(history: list[dict], path: Path) -> None:
     """Loss curves as a PNG (matplotlib if installed, else cv2 drawing); atomic."""
     from idnrefine.io.atomic import atomic_path
+
     if not history:
         return
     steps = np.array([h["step"] for h in history])
@@ -291,16 +322,18 @@ def plot_history(history: list[dict], path: Path) -> None:
     with atomic_path(path) as tmp:
         try:
             import matplotlib
+
             matplotlib.use("Agg")
             import matplotlib.pyplot as plt
+
             fig, ax = plt.subplots(figsize=(7, 4))
             win = max(1, min(20, len(history) // 5))
             for k in keys:
                 v = np.array([h.get(k, np.nan) for h in history], dtype=np.float64)
-                line, = ax.plot(steps, v, alpha=0.25)
+                (line,) = ax.plot(steps, v, alpha=0.25)
                 # batches alternate between data sources: the running mean shows the trend
                 sm = np.convolve(np.nan_to_num(v), np.ones(win) / win, mode="valid")
-                ax.plot(steps[win - 1:], sm, color=line.get_color(), label=f"{k} (mean of {win})")
+                ax.plot(steps[win - 1 :], sm, color=line.get_color(), label=f"{k} (mean of {win})")
             ax.set_yscale("log")
             ax.set_xlabel("step")
             ax.legend()
@@ -319,10 +352,10 @@ def plot_history(history: list[dict], path: Path) -> None:
 
 def _batches(cfg: TrainOptions, rng: np.random.Generator) -> Iterator[list[Sample]]:
     data = cfg.data
-    size = tuple(data.size)
+    size = data.size
     streams = []
     if data.synthetic:
-        streams.append(synthetic_samples(tuple(data.synthetic_size), data.num_sources, rng))
+        streams.append(synthetic_samples(data.synthetic_size, data.num_sources, rng))
     if data.posed:
         streams.append(posed_samples(posed_train_views(data.posed), size, data.num_sources, rng))
     if not streams:
@@ -335,8 +368,12 @@ def _batches(cfg: TrainOptions, rng: np.random.Generator) -> Iterator[list[Sampl
         yield [next(stream) for _ in range(cfg.batch_size)]
 
 
-def train(config: str | Path | dict | TrainOptions, *, progress: Progress | None = None,
-          log: Callable[[dict], None] | None = None) -> dict:
+def train(
+    config: str | Path | dict | TrainOptions,
+    *,
+    progress: Progress | None = None,
+    log: Callable[[dict], None] | None = None,
+) -> dict:
     """Train (or resume) as the config says; returns ``{"checkpoint", "steps", "history"}``.
 
     Args:
@@ -370,8 +407,7 @@ def train(config: str | Path | dict | TrainOptions, *, progress: Progress | None
     while step < total and time.time() < deadline:
         stage = 1 if step < cfg.stage1_steps else 2
         batch = collate(next(batches), device)
-        loss, parts = training_loss(model, batch, cfg.weights, stage=stage,
-                                    solver_iterations=cfg.solver_iterations)
+        loss, parts = training_loss(model, batch, cfg.weights, stage=stage, solver_iterations=cfg.solver_iterations)
         opt.zero_grad()
         if torch.isfinite(loss):
             loss.backward()
@@ -389,12 +425,25 @@ def train(config: str | Path | dict | TrainOptions, *, progress: Progress | None
             if step == cfg.stage1_steps:
                 save_checkpoint(out / "stage1.pt", model, step=step, stage=1, train_config=cfg_map, history=history)
             plot_history(history, out / "loss.png")
-    save_checkpoint(last, model, optimizer=opt, step=step, train_config=cfg_map, history=history,
-                    stage=1 if step <= cfg.stage1_steps else 2)
-    final = save_checkpoint(out / "final.pt", model, step=step, train_config=cfg_map, history=history,
-                            stage=1 if step <= cfg.stage1_steps else 2)
+    save_checkpoint(
+        last,
+        model,
+        optimizer=opt,
+        step=step,
+        train_config=cfg_map,
+        history=history,
+        stage=1 if step <= cfg.stage1_steps else 2,
+    )
+    final = save_checkpoint(
+        out / "final.pt",
+        model,
+        step=step,
+        train_config=cfg_map,
+        history=history,
+        stage=1 if step <= cfg.stage1_steps else 2,
+    )
     from idnrefine.io.atomic import write_text_atomic
+
     write_text_atomic(out / "history.json", json.dumps(history))
     plot_history(history, out / "loss.png")
-    return {"checkpoint": str(final), "steps": step, "history": history,
-            "stopped_early": step < total}
+    return {"checkpoint": str(final), "steps": step, "history": history, "stopped_early": step < total}

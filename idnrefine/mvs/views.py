@@ -29,8 +29,9 @@ THETA0, SIGMA_BELOW, SIGMA_ABOVE = 3.0, 1.0, 3.0
 SIGMA_ROTATION = 15.0
 
 
-def pair_scores(target: View, candidates: list[View], depths: tuple[float, float, float],
-                samples: int = 12) -> np.ndarray:
+def pair_scores(
+    target: View, candidates: list[View], depths: tuple[float, float, float], samples: int = 12
+) -> np.ndarray:
     """Score of each candidate as a source for ``target``.
 
     Args:
@@ -63,14 +64,14 @@ def pair_scores(target: View, candidates: list[View], depths: tuple[float, float
     sigma = np.where(theta < THETA0, SIGMA_BELOW, SIGMA_ABOVE)
     R = np.einsum("cij,jk->cik", T[:, :3, :3], wfc[:3, :3])  # candidate_from_target rotations
     rot = np.rad2deg(np.arccos(np.clip((np.trace(R, axis1=1, axis2=2) - 1) / 2, -1, 1)))
-    score = (overlap * np.exp(-((theta - THETA0) ** 2) / (2 * sigma ** 2))
-             * np.exp(-(rot ** 2) / (2 * SIGMA_ROTATION ** 2)))
+    score = overlap * np.exp(-((theta - THETA0) ** 2) / (2 * sigma**2)) * np.exp(-(rot**2) / (2 * SIGMA_ROTATION**2))
     same = np.array([c.name == target.name for c in candidates])
     return np.where(same | (theta < 1e-3), 0.0, score)
 
 
-def select_sources(target: View, views: list[View], depths: tuple[float, float, float], num: int = 3,
-                   min_score: float = 1e-3) -> list[str]:
+def select_sources(
+    target: View, views: list[View], depths: tuple[float, float, float], num: int = 3, min_score: float = 1e-3
+) -> list[str]:
     """The ``num`` best-scoring source views for ``target`` (names, best first)."""
     s = pair_scores(target, views, depths)
     order = np.argsort(-s, kind="stable")

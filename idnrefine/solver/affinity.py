@@ -18,8 +18,13 @@ Tensor = torch.Tensor
 MAX_COLOR_EXPONENT = 20.0
 
 
-def bilateral_affinity(image: Tensor, offsets: Sequence[int] = (1, 3, 5, 10), sigma_spatial: float = 5.0,
-                       sigma_color: float = 50.0, max_color_exponent: float = MAX_COLOR_EXPONENT) -> Tensor:
+def bilateral_affinity(
+    image: Tensor,
+    offsets: Sequence[int] = (1, 3, 5, 10),
+    sigma_spatial: float = 5.0,
+    sigma_color: float = 50.0,
+    max_color_exponent: float = MAX_COLOR_EXPONENT,
+) -> Tensor:
     """``w_ij = exp(-|x_i - x_j| / σ_s - min(||I_i - I_j||² / σ_c, cap))``, 0 outside the image.
 
     Args:

@@ -95,6 +95,7 @@ def _jit(fn):
 
 # ----------------------------------------------------------------------------- kernels (numba)
 
+
 def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
     """``out[2m]`` = weight to the neighbour ``(o_m, 0)`` below, ``out[2m+1]`` to ``(0, o_m)`` right.
 
@@ -118,7 +119,7 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                 if n > 0:
                     for ch in range(c):
                         A = image[ch, y, 0:n]
-                        B = image[ch, yy, xo:xo + n]
+                        B = image[ch, yy, xo : xo + n]
                         for i in range(n):
                             t = np.float64(A[i]) - np.float64(B[i])
                             d2[i] += t * t
@@ -149,8 +150,27 @@ def _ray_step(kinv, dx, dy, step):
     return step[0], step[1], step[2]
 
 
-def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alpha, decay, plane_eps,
-              ratio_max, conf_eps, out_d, out_cd):
+def _d_kernel(
+    depth,
+    normal,
+    cd,
+    cn,
+    ad,
+    ac,
+    aff,
+    ach,
+    aat,
+    dys,
+    dxs,
+    kinv,
+    alpha,
+    decay,
+    plane_eps,
+    ratio_max,
+    conf_eps,
+    out_d,
+    out_cd,
+):
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
 
     Per row, neighbours outer and pixels inner: the inner loop streams contiguous 0-based row
@@ -207,7 +227,7 @@ def _d_kernel(depth, normal, cd, cn, ad, ac, aff, ach, aat, dys, dxs, kinv, alph
             # ``x + dx`` is a branch per load that kept LLVM from vectorising (4.7x, measured)
             j0 = x0 + dx
             j1 = x1 + dx
-            A = aff[c, ay, x0 + ao:x1 + ao]
+            A = aff[c, ay, x0 + ao : x1 + ao]
             DJ = depth[yj, j0:j1]
             NX = normal[0, yj, j0:j1]
             NY = normal[1, yj, j0:j1]
@@ -279,8 +299,28 @@ def _slopes(nx, ny, nz, limit):
     return min(max(nx * r, -limit), limit), min(max(ny * r, -limit), limit)
 
 
-def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, focal, alpha, decay,
-              limit, rel_eps, fit_spread, conf_eps, fit):
+def _n_kernel(
+    depth,
+    cd,
+    normal,
+    cn,
+    an,
+    anc,
+    aff,
+    ach,
+    aat,
+    dys,
+    dxs,
+    kinv,
+    focal,
+    alpha,
+    decay,
+    limit,
+    rel_eps,
+    fit_spread,
+    conf_eps,
+    fit,
+):
     """One N-step + ``_evolve`` of conf_n on the new depth; ``normal`` and ``cn`` in place.
 
     ``fit=True`` is ``geometry.normals_from_depth`` instead (no data term, the pixel's own weight
@@ -323,7 +363,7 @@ def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, foc
             j0 = x0 + dx
             j1 = x1 + dx
             sx, sy, sz = _ray_step(kinv, dx, dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
-            A = aff[c, ay, x0 + ao:x1 + ao]
+            A = aff[c, ay, x0 + ao : x1 + ao]
             DJ = depth[yj, j0:j1]
             DI = depth[y, x0:x1]
             CD = cd[yj, j0:j1]
@@ -441,8 +481,27 @@ def _n_kernel(depth, cd, normal, cn, an, anc, aff, ach, aat, dys, dxs, kinv, foc
         N2[:] = o2
         CNR[:] = oc
 
-def _upsample_kernel(dc, nc, cdc, cnc, imgc, imgf, kinv_c, kinv_f, sigma_color, cap, plane_eps, ratio_max,
-                     ixs, wxs, out_d, out_n, out_cd, out_cn):
+
+def _upsample_kernel(
+    dc,
+    nc,
+    cdc,
+    cnc,
+    imgc,
+    imgf,
+    kinv_c,
+    kinv_f,
+    sigma_color,
+    cap,
+    plane_eps,
+    ratio_max,
+    ixs,
+    wxs,
+    out_d,
+    out_n,
+    out_cd,
+    out_cn,
+):
     """``pyramid.upsample_prior`` per fine pixel: its four nearest coarse pixels' planes, weighted by
     bilinear position, colour and confidence.
 
@@ -502,8 +561,9 @@ def _upsample_kernel(dc, nc, cdc, cnc, imgc, imgf, kinv_c, kinv_f, sigma_color, 
                     gy = np.float64(N1[j])
                     gz = np.float64(N2[j])
                     fj = np.float64(j)
-                    pnum = (gx * (kinv_c[0, 0] * fj + cy0) + gy * (kinv_c[1, 0] * fj + cy1)
-                            + gz * (kinv_c[2, 0] * fj + cy2))
+                    pnum = (
+                        gx * (kinv_c[0, 0] * fj + cy0) + gy * (kinv_c[1, 0] * fj + cy1) + gz * (kinv_c[2, 0] * fj + cy2)
+                    )
                     fx = kinv_f[0, 0] * x + fy0
                     fyy = kinv_f[1, 0] * x + fy1
                     fz = kinv_f[2, 0] * x + fy2
@@ -564,12 +624,12 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
             for yy in range(2 * y2, min(2 * y2 + 2, h)):
                 for xx in range(2 * x2, min(2 * x2 + 2, w)):
                     c_d = np.float64(cd[yy, xx])
-                    wd = (c_d * c_d) * (c_d * c_d) if four else c_d ** sharpness  # pow() is a slow call
+                    wd = (c_d * c_d) * (c_d * c_d) if four else c_d**sharpness  # pow() is a slow call
                     sd += wd * np.float64(d[yy, xx])
                     scd += wd * c_d
                     swd += wd
                     c_n = np.float64(cn[yy, xx])
-                    wn = (c_n * c_n) * (c_n * c_n) if four else c_n ** sharpness
+                    wn = (c_n * c_n) * (c_n * c_n) if four else c_n**sharpness
                     n0 += wn * np.float64(n[0, yy, xx])
                     n1 += wn * np.float64(n[1, yy, xx])
                     n2 += wn * np.float64(n[2, yy, xx])
@@ -610,6 +670,7 @@ if HAVE_NUMBA:
 
 # ------------------------------------------------------------------------------- host side
 
+
 def neighbour_table(offsets: Sequence[int], compact: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Per neighbour ``k`` (order of :func:`geometry.neighbour_offsets`): ``dy, dx``, the affinity
     channel and whether it is read at the neighbour ``j`` (compact storage) or at ``i``.
@@ -631,8 +692,14 @@ def neighbour_table(offsets: Sequence[int], compact: bool) -> tuple[np.ndarray, 
     return dys, dxs, ch, at_j
 
 
-def compact_affinity(image: np.ndarray, offsets: Sequence[int], sigma_spatial: float, sigma_color: float,
-                     dtype=np.float32, max_color_exponent: float = MAX_COLOR_EXPONENT) -> np.ndarray:
+def compact_affinity(
+    image: np.ndarray,
+    offsets: Sequence[int],
+    sigma_spatial: float,
+    sigma_color: float,
+    dtype=np.float32,
+    max_color_exponent: float = MAX_COLOR_EXPONENT,
+) -> np.ndarray:
     """Half of :func:`affinity.bilateral_affinity` (the down and right neighbours), by symmetry.
 
     Args:
@@ -692,8 +759,15 @@ def _stack(items: list, device) -> tuple[Tensor, ...]:
     return tuple(out)
 
 
-def normals_from_depth_numba(depth: Tensor, weight: Tensor, image: Tensor, K: Tensor, offsets: Sequence[int],
-                             sigma_spatial: float, sigma_color: float) -> tuple[Tensor, Tensor, CompactAffinity]:
+def normals_from_depth_numba(
+    depth: Tensor,
+    weight: Tensor,
+    image: Tensor,
+    K: Tensor,
+    offsets: Sequence[int],
+    sigma_spatial: float,
+    sigma_color: float,
+) -> tuple[Tensor, Tensor, CompactAffinity]:
     """``geometry.normals_from_depth(depth, K, weight, offsets, bilateral_affinity(image, ...))`` (CPU, no grad).
 
     Args:
@@ -717,18 +791,51 @@ def normals_from_depth_numba(depth: Tensor, weight: Tensor, image: Tensor, K: Te
         sup = np.zeros_like(d)
         kinv = kinv_t[i].detach().cpu().numpy()
         with _LAUNCH:
-            _n_nb(d, wt, n, sup, n, sup, aff, ch, at_j, dys, dxs, kinv, float(focal[i]), 0.0, 1.0,
-                  SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, True)
+            _n_nb(
+                d,
+                wt,
+                n,
+                sup,
+                n,
+                sup,
+                aff,
+                ch,
+                at_j,
+                dys,
+                dxs,
+                kinv,
+                float(focal[i]),
+                0.0,
+                1.0,
+                SLOPE_LIMIT,
+                REL_EPS,
+                FIT_SPREAD,
+                CONF_EPS,
+                True,
+            )
         maps.append(aff)
         outs.append((n, sup))
     normal, support = _stack(outs, depth.device)
     return normal, support, CompactAffinity(maps, tuple(int(o) for o in offsets))
 
 
-def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
-                      iterations: int, offsets: Sequence[int], alpha: float, sigma_spatial: float,
-                      sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None
-                      ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def solve_level_numba(
+    depth: Tensor,
+    normal: Tensor,
+    conf_d: Tensor,
+    conf_n: Tensor,
+    image: Tensor,
+    K: Tensor,
+    *,
+    iterations: int,
+    offsets: Sequence[int],
+    alpha: float,
+    sigma_spatial: float,
+    sigma_color: float,
+    anchor: str,
+    decay: float,
+    affinity: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the numba kernels (CPU, no gradient). Same arguments, same results.
 
     Args:
@@ -744,6 +851,7 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
     focal = torch.sqrt(K[:, 0, 0] * K[:, 1, 1])
     outs = []
     for i in range(depth.shape[0]):
+
         def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
@@ -771,23 +879,71 @@ def solve_level_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Ten
         for _ in range(iterations):
             ad, ac = (d, cd) if anchor == "current" else (d0, cd0)
             with _LAUNCH:
-                _d_nb(d, n, cd, cn, ad, ac, aff, ch, at_j, dys, dxs, kinv, float(alpha), float(decay), PLANE_EPS,
-                      MAX_DEPTH_RATIO, CONF_EPS, d_next, cd_next)
+                _d_nb(
+                    d,
+                    n,
+                    cd,
+                    cn,
+                    ad,
+                    ac,
+                    aff,
+                    ch,
+                    at_j,
+                    dys,
+                    dxs,
+                    kinv,
+                    float(alpha),
+                    float(decay),
+                    PLANE_EPS,
+                    MAX_DEPTH_RATIO,
+                    CONF_EPS,
+                    d_next,
+                    cd_next,
+                )
             d, d_next = d_next, d
             cd, cd_next = cd_next, cd
             an, anc = (n, cn) if anchor == "current" else (n0, cn0)
             with _LAUNCH:
-                _n_nb(d, cd, n, cn, an, anc, aff, ch, at_j, dys, dxs, kinv, f, float(alpha), float(decay),
-                      SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, False)
+                _n_nb(
+                    d,
+                    cd,
+                    n,
+                    cn,
+                    an,
+                    anc,
+                    aff,
+                    ch,
+                    at_j,
+                    dys,
+                    dxs,
+                    kinv,
+                    f,
+                    float(alpha),
+                    float(decay),
+                    SLOPE_LIMIT,
+                    REL_EPS,
+                    FIT_SPREAD,
+                    CONF_EPS,
+                    False,
+                )
         del d_next, cd_next
         outs.append((d, n, cd, cn))
     d_t, n_t, cd_t, cn_t = _stack(outs, depth.device)
     return d_t, n_t, cd_t, cn_t
 
 
-def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, conf_n_c: Tensor, image_c: Tensor,
-                         K_c: Tensor, image_f: Tensor, K_f: Tensor, sigma_color: float, max_color_exponent: float
-                         ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def upsample_prior_numba(
+    depth_c: Tensor,
+    normal_c: Tensor,
+    conf_d_c: Tensor,
+    conf_n_c: Tensor,
+    image_c: Tensor,
+    K_c: Tensor,
+    image_f: Tensor,
+    K_f: Tensor,
+    sigma_color: float,
+    max_color_exponent: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """:func:`idnrefine.solver.pyramid.upsample_prior` in one pass (CPU, no gradient); same arguments."""
     _require_numba()
     np_dtype = _np_dtype(depth_c)
@@ -806,6 +962,7 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
         ixs[ox] = np.clip(ix, 0, wc - 1)
     outs = []
     for i in range(depth_c.shape[0]):
+
         def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
@@ -814,17 +971,34 @@ def upsample_prior_numba(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, co
         cd = np.empty((hf, wf), np_dtype)
         cn = np.empty((hf, wf), np_dtype)
         with _LAUNCH:
-            _upsample_nb(arr(depth_c[:, 0]), arr(normal_c), arr(conf_d_c[:, 0]), arr(conf_n_c[:, 0]), arr(image_c),
-                         arr(image_f), kc[i].detach().cpu().numpy(), kf[i].detach().cpu().numpy(),
-                         float(sigma_color), float(max_color_exponent), PLANE_EPS, MAX_DEPTH_RATIO, ixs, wxs,
-                         d, n, cd, cn)
+            _upsample_nb(
+                arr(depth_c[:, 0]),
+                arr(normal_c),
+                arr(conf_d_c[:, 0]),
+                arr(conf_n_c[:, 0]),
+                arr(image_c),
+                arr(image_f),
+                kc[i].detach().cpu().numpy(),
+                kf[i].detach().cpu().numpy(),
+                float(sigma_color),
+                float(max_color_exponent),
+                PLANE_EPS,
+                MAX_DEPTH_RATIO,
+                ixs,
+                wxs,
+                d,
+                n,
+                cd,
+                cn,
+            )
         outs.append((d, n, cd, cn))
     d_t, n_t, cd_t, cn_t = _stack(outs, depth_c.device)
     return d_t, n_t, cd_t, cn_t
 
 
-def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
-                     ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+def downsample_numba(
+    depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """:func:`idnrefine.solver.pyramid.downsample` in one pass (CPU, no gradient); same arguments."""
     from idnrefine.geometry import scale_intrinsics
     from idnrefine.solver.pyramid import SHARPNESS, next_size
@@ -834,15 +1008,22 @@ def downsample_numba(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tens
     h2, w2 = next_size(*depth.shape[-2:])
     outs = []
     for i in range(depth.shape[0]):
+
         def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
         img = arr(image)
-        o = (np.empty((h2, w2), np_dtype), np.empty((3, h2, w2), np_dtype), np.empty((h2, w2), np_dtype),
-             np.empty((h2, w2), np_dtype), np.empty((img.shape[0], h2, w2), np_dtype))
+        o = (
+            np.empty((h2, w2), np_dtype),
+            np.empty((3, h2, w2), np_dtype),
+            np.empty((h2, w2), np_dtype),
+            np.empty((h2, w2), np_dtype),
+            np.empty((img.shape[0], h2, w2), np_dtype),
+        )
         with _LAUNCH:
-            _downsample_nb(arr(depth[:, 0]), arr(normal), arr(conf_d[:, 0]), arr(conf_n[:, 0]), img, float(SHARPNESS),
-                           *o)
+            _downsample_nb(
+                arr(depth[:, 0]), arr(normal), arr(conf_d[:, 0]), arr(conf_n[:, 0]), img, float(SHARPNESS), *o
+            )
         outs.append(o)
     d_t, n_t, cd_t, cn_t, img_t = _stack(outs, depth.device)
     return d_t, n_t, cd_t, cn_t, img_t, scale_intrinsics(K, 0.5)

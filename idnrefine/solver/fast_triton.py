@@ -58,8 +58,17 @@ if HAVE_TRITON:
     @triton.jit
     def _load_kinv(kinv):
         """The nine entries of the row-major ``K^-1``."""
-        return (tl.load(kinv + 0), tl.load(kinv + 1), tl.load(kinv + 2), tl.load(kinv + 3), tl.load(kinv + 4),
-                tl.load(kinv + 5), tl.load(kinv + 6), tl.load(kinv + 7), tl.load(kinv + 8))
+        return (
+            tl.load(kinv + 0),
+            tl.load(kinv + 1),
+            tl.load(kinv + 2),
+            tl.load(kinv + 3),
+            tl.load(kinv + 4),
+            tl.load(kinv + 5),
+            tl.load(kinv + 6),
+            tl.load(kinv + 7),
+            tl.load(kinv + 8),
+        )
 
     @triton.jit
     def _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, xf, yf):
@@ -79,8 +88,29 @@ if HAVE_TRITON:
         return dx, dy, xj, yj, yj * W + xj, inside, a
 
     @triton.jit
-    def _d_kernel(depth, normal, cd, cn, ad, ac, aff, dys, dxs, kinv, H, W, NK, alpha, decay, plane_eps,
-                  ratio_max, conf_eps, out_d, out_cd, BLOCK: tl.constexpr):
+    def _d_kernel(
+        depth,
+        normal,
+        cd,
+        cn,
+        ad,
+        ac,
+        aff,
+        dys,
+        dxs,
+        kinv,
+        H,
+        W,
+        NK,
+        alpha,
+        decay,
+        plane_eps,
+        ratio_max,
+        conf_eps,
+        out_d,
+        out_cd,
+        BLOCK: tl.constexpr,
+    ):
         p, m, y, x, HW = _pixel_block(H, W, BLOCK)
         k00, k01, k02, k10, k11, k12, k20, k21, k22 = _load_kinv(kinv)
         rx, ry, rz = _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, x.to(tl.float32), y.to(tl.float32))
@@ -139,8 +169,29 @@ if HAVE_TRITON:
         tl.store(out_cd + p, tl.where(new > 0.0, c_new, 0.0), mask=m)
 
     @triton.jit
-    def _n_kernel(depth, cd, normal, cn, an, anc, aff, dys, dxs, kinv, H, W, NK, focal, alpha, decay, limit,
-                  rel_eps, fit_spread, conf_eps, BLOCK: tl.constexpr):
+    def _n_kernel(
+        depth,
+        cd,
+        normal,
+        cn,
+        an,
+        anc,
+        aff,
+        dys,
+        dxs,
+        kinv,
+        H,
+        W,
+        NK,
+        focal,
+        alpha,
+        decay,
+        limit,
+        rel_eps,
+        fit_spread,
+        conf_eps,
+        BLOCK: tl.constexpr,
+    ):
         p, m, y, x, HW = _pixel_block(H, W, BLOCK)
         k00, k01, k02, k10, k11, k12, k20, k21, k22 = _load_kinv(kinv)
         rx, ry, rz = _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, x.to(tl.float32), y.to(tl.float32))
@@ -177,8 +228,12 @@ if HAVE_TRITON:
         ox = tl.load(normal + p, mask=m, other=0.0)
         oy = tl.load(normal + HW + p, mask=m, other=0.0)
         oz = tl.load(normal + 2 * HW + p, mask=m, other=-1.0)
-        a_hat, b_hat = _slopes(tl.load(an + p, mask=m, other=0.0), tl.load(an + HW + p, mask=m, other=0.0),
-                               tl.load(an + 2 * HW + p, mask=m, other=-1.0), limit)
+        a_hat, b_hat = _slopes(
+            tl.load(an + p, mask=m, other=0.0),
+            tl.load(an + HW + p, mask=m, other=0.0),
+            tl.load(an + 2 * HW + p, mask=m, other=-1.0),
+            limit,
+        )
         prior = alpha * tl.load(anc + p, mask=m, other=0.0)
         ci = tl.where(valid, tl.load(cd + p, mask=m, other=0.0), 0.0)
         a11 = prior + ci * s11
@@ -227,10 +282,23 @@ if HAVE_TRITON:
         tl.store(cn + p, tl.where(valid, c_new, 0.0), mask=m)
 
 
-def solve_level_triton(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
-                       iterations: int, offsets: Sequence[int], alpha: float, sigma_spatial: float,
-                       sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None
-                       ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def solve_level_triton(
+    depth: Tensor,
+    normal: Tensor,
+    conf_d: Tensor,
+    conf_n: Tensor,
+    image: Tensor,
+    K: Tensor,
+    *,
+    iterations: int,
+    offsets: Sequence[int],
+    alpha: float,
+    sigma_spatial: float,
+    sigma_color: float,
+    anchor: str,
+    decay: float,
+    affinity: Tensor | None = None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the Triton kernels (float32, no gradient); arguments as there.
 
     Runs on CUDA tensors, or on CPU tensors under ``TRITON_INTERPRET=1``.
@@ -263,13 +331,55 @@ def solve_level_triton(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Te
         d_next, cd_next = torch.empty_like(d), torch.empty_like(cd)
         for _ in range(iterations):
             ad, ac = (d, cd) if anchor == "current" else (d0, cd0)
-            _d_kernel[grid](d, n, cd, cn, ad, ac, aff, dys, dxs, ki, h, w, len(nb), float(alpha), float(decay),
-                            PLANE_EPS, MAX_DEPTH_RATIO, CONF_EPS, d_next, cd_next, BLOCK=BLOCK)
+            _d_kernel[grid](
+                d,
+                n,
+                cd,
+                cn,
+                ad,
+                ac,
+                aff,
+                dys,
+                dxs,
+                ki,
+                h,
+                w,
+                len(nb),
+                float(alpha),
+                float(decay),
+                PLANE_EPS,
+                MAX_DEPTH_RATIO,
+                CONF_EPS,
+                d_next,
+                cd_next,
+                BLOCK=BLOCK,
+            )
             d, d_next = d_next, d
             cd, cd_next = cd_next, cd
             an, anc = (n, cn) if anchor == "current" else (n0, cn0)
-            _n_kernel[grid](d, cd, n, cn, an, anc, aff, dys, dxs, ki, h, w, len(nb), float(focal[i]), float(alpha),
-                            float(decay), SLOPE_LIMIT, REL_EPS, FIT_SPREAD, CONF_EPS, BLOCK=BLOCK)
+            _n_kernel[grid](
+                d,
+                cd,
+                n,
+                cn,
+                an,
+                anc,
+                aff,
+                dys,
+                dxs,
+                ki,
+                h,
+                w,
+                len(nb),
+                float(focal[i]),
+                float(alpha),
+                float(decay),
+                SLOPE_LIMIT,
+                REL_EPS,
+                FIT_SPREAD,
+                CONF_EPS,
+                BLOCK=BLOCK,
+            )
         outs.append((d, n, cd, cn))
     d = torch.stack([o[0] for o in outs])[:, None].to(out_dtype)
     n = torch.stack([o[1] for o in outs]).to(out_dtype)

@@ -78,17 +78,18 @@ def pool(x: Tensor, weight: Tensor) -> tuple[Tensor, Tensor]:
     return torch.where(has, xw / torch.where(has, ws, torch.ones_like(ws)), torch.zeros_like(xw)), ws
 
 
-def downsample(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
-               ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
+def downsample(
+    depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
     """One pyramid level down: maps ``(B, C, H, W)`` -> ``(B, C, ceil(H/2), ceil(W/2))``, K for it.
 
     Depth and its confidence pool with weights ``c_d^SHARPNESS``; normals (renormalised) and their
     confidence with ``c_n^SHARPNESS``; the image by a plain mean of the pixels that exist.
     """
-    wd = conf_d ** SHARPNESS
+    wd = conf_d**SHARPNESS
     d2, _ = pool(depth, wd)
     cd2, _ = pool(conf_d, wd)
-    wn = conf_n ** SHARPNESS
+    wn = conf_n**SHARPNESS
     n2, _ = pool(normal, wn)
     cn2, _ = pool(conf_n, wn)
     norm = norm3(n2)
@@ -100,9 +101,18 @@ def downsample(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, im
     return d2, n2, cd2, cn2, img2, scale_intrinsics(K, 0.5)
 
 
-def upsample_prior(depth_c: Tensor, normal_c: Tensor, conf_d_c: Tensor, conf_n_c: Tensor, image_c: Tensor,
-                   K_c: Tensor, image_f: Tensor, K_f: Tensor, sigma_color: float, max_color_exponent: float
-                   ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def upsample_prior(
+    depth_c: Tensor,
+    normal_c: Tensor,
+    conf_d_c: Tensor,
+    conf_n_c: Tensor,
+    image_c: Tensor,
+    K_c: Tensor,
+    image_f: Tensor,
+    K_f: Tensor,
+    sigma_color: float,
+    max_color_exponent: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """A coarse level's solution as the prior of the next finer level (joint bilateral, along planes).
 
     Each fine pixel looks at its four nearest coarse pixels; each contributes the depth where the

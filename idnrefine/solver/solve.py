@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from idnrefine.options import SolverOptions, with_overrides
 from idnrefine.geometry import default_normal, norm3, normals_from_depth, rays, valid_depth
+from idnrefine.options import SolverOptions, with_overrides
 from idnrefine.solver.affinity import MAX_COLOR_EXPONENT, bilateral_affinity
 from idnrefine.solver.pyramid import downsample, upsample_prior, want_coarser
 from idnrefine.solver.steps import d_step, n_step
@@ -60,8 +60,9 @@ class SolveResult:
     levels: int = 1
 
 
-def _clean(depth: Tensor, normal: Tensor | None, conf_d: Tensor, conf_n: Tensor | None
-           ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
+def _clean(
+    depth: Tensor, normal: Tensor | None, conf_d: Tensor, conf_n: Tensor | None
+) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
     """Missing depth (0, negative, non-finite) and non-finite maps become "no data", conf 0."""
     valid = valid_depth(depth)
     depth = torch.where(valid, depth, torch.zeros_like(depth))
@@ -119,9 +120,18 @@ def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
     return "torch"
 
 
-def take_prior(d: Tensor, n: Tensor, cd: Tensor, cn: Tensor, img: Tensor, k: Tensor, prior: tuple,
-               sigma_color: float, prior_weight: float, backend: str = "torch"
-               ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def take_prior(
+    d: Tensor,
+    n: Tensor,
+    cd: Tensor,
+    cn: Tensor,
+    img: Tensor,
+    k: Tensor,
+    prior: tuple,
+    sigma_color: float,
+    prior_weight: float,
+    backend: str = "torch",
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Hand a coarser level's solution ``prior = (d, n, c_d, c_n, image, K)`` to this level.
 
     A pixel takes the prior's depth (confidence × ``prior_weight``) where its own depth confidence
@@ -146,10 +156,24 @@ def take_prior(d: Tensor, n: Tensor, cd: Tensor, cn: Tensor, img: Tensor, k: Ten
     return d, n, cd, cn
 
 
-def _solve_level(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor, *,
-                 iterations: int, offsets: Sequence[int], alpha: float, sigma_spatial: float,
-                 sigma_color: float, anchor: str, decay: float, affinity: Tensor | None = None,
-                 backend: str = "torch") -> tuple[Tensor, Tensor, Tensor, Tensor]:
+def _solve_level(
+    depth: Tensor,
+    normal: Tensor,
+    conf_d: Tensor,
+    conf_n: Tensor,
+    image: Tensor,
+    K: Tensor,
+    *,
+    iterations: int,
+    offsets: Sequence[int],
+    alpha: float,
+    sigma_spatial: float,
+    sigma_color: float,
+    anchor: str,
+    decay: float,
+    affinity: Tensor | None = None,
+    backend: str = "torch",
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``.
 
     ``backend`` ``numba`` / ``triton`` run the fused kernels of ``solver.fast`` (same results, no
@@ -159,9 +183,22 @@ def _solve_level(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, 
         from idnrefine.solver import fast, fast_triton
 
         run = fast.solve_level_numba if backend == "numba" else fast_triton.solve_level_triton
-        return run(depth, normal, conf_d, conf_n, image, K, iterations=iterations, offsets=offsets, alpha=alpha,
-                   sigma_spatial=sigma_spatial, sigma_color=sigma_color, anchor=anchor, decay=decay,
-                   affinity=affinity)
+        return run(
+            depth,
+            normal,
+            conf_d,
+            conf_n,
+            image,
+            K,
+            iterations=iterations,
+            offsets=offsets,
+            alpha=alpha,
+            sigma_spatial=sigma_spatial,
+            sigma_color=sigma_color,
+            anchor=anchor,
+            decay=decay,
+            affinity=affinity,
+        )
     if affinity is None:
         affinity = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
     r = rays(K, *depth.shape[-2:])
@@ -176,22 +213,38 @@ def _solve_level(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, 
     return depth, normal, conf_d, conf_n
 
 
-def _initial_normals(depth: Tensor, conf_d: Tensor, image: Tensor, K: Tensor, offsets: Sequence[int],
-                     sigma_spatial: float, sigma_color: float, backend: str = "torch") -> tuple[Tensor, Tensor, Any]:
+def _initial_normals(
+    depth: Tensor,
+    conf_d: Tensor,
+    image: Tensor,
+    K: Tensor,
+    offsets: Sequence[int],
+    sigma_spatial: float,
+    sigma_color: float,
+    backend: str = "torch",
+) -> tuple[Tensor, Tensor, Any]:
     if backend == "numba":  # same fit in the fused kernel; its compact affinity is reused by the level
         from idnrefine.solver import fast
 
-        n, support, compact = fast.normals_from_depth_numba(depth, conf_d, image, K, offsets, sigma_spatial,
-                                                            sigma_color)
+        n, support, compact = fast.normals_from_depth_numba(
+            depth, conf_d, image, K, offsets, sigma_spatial, sigma_color
+        )
         return n, conf_d * support, compact
     aff = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
     n, support = normals_from_depth(depth, K, weight=conf_d, offsets=offsets, affinity=aff)
     return n, conf_d * support, aff
 
 
-def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, conf_depth: Tensor,
-                conf_normal: Tensor | None = None, options: SolverOptions | None = None, **overrides: Any
-                ) -> SolveResult:
+def solve_torch(
+    depth: Tensor,
+    normal: Tensor | None,
+    image: Tensor,
+    K: Tensor,
+    conf_depth: Tensor,
+    conf_normal: Tensor | None = None,
+    options: SolverOptions | None = None,
+    **overrides: Any,
+) -> SolveResult:
     """The solver on batched torch tensors; see :func:`idnrefine.solver.solve`."""
     opt = with_overrides(options, SolverOptions, overrides)
     if opt.anchor not in ("current", "initial"):
@@ -211,10 +264,21 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
     if K.shape != (b, 3, 3):
         raise ValueError(f"K must be ({b},3,3), got {tuple(K.shape)}")
     estimate = normal is None
-    depth, normal, conf_d, conf_n = _clean(depth, None if normal is None else normal.to(dtype), conf_depth.to(dtype),
-                                           None if conf_normal is None else conf_normal.to(dtype))
-    kw: dict[str, Any] = dict(offsets=offsets, alpha=opt.alpha, sigma_spatial=sigma_spatial,
-                              sigma_color=sigma_color, anchor=opt.anchor, decay=opt.decay, backend=backend)
+    depth, normal, conf_d, conf_n = _clean(
+        depth,
+        None if normal is None else normal.to(dtype),
+        conf_depth.to(dtype),
+        None if conf_normal is None else conf_normal.to(dtype),
+    )
+    kw: dict[str, Any] = dict(
+        offsets=offsets,
+        alpha=opt.alpha,
+        sigma_spatial=sigma_spatial,
+        sigma_color=sigma_color,
+        anchor=opt.anchor,
+        decay=opt.decay,
+        backend=backend,
+    )
 
     # level 0 is the input resolution; estimated normals are re-fitted on every level, where
     # pooled sparse points are dense enough to fit planes
@@ -256,15 +320,27 @@ def solve_torch(depth: Tensor, normal: Tensor | None, image: Tensor, K: Tensor, 
     assert prior is not None  # the pyramid has at least one level
     d, n, cd, cn, _, _ = prior
     filled = d > 0
-    return SolveResult(depth=torch.where(filled, d, torch.zeros_like(d)), normal=n,
-                       confidence=torch.where(filled, cd, torch.zeros_like(cd)).clamp(0, 1),
-                       confidence_normal=torch.where(filled, cn, torch.zeros_like(cn)).clamp(0, 1),
-                       levels=n_levels)
+    return SolveResult(
+        depth=torch.where(filled, d, torch.zeros_like(d)),
+        normal=n,
+        confidence=torch.where(filled, cd, torch.zeros_like(cd)).clamp(0, 1),
+        confidence_normal=torch.where(filled, cn, torch.zeros_like(cn)).clamp(0, 1),
+        levels=n_levels,
+    )
 
 
-def solve(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, conf_normal: Any = None,
-          options: SolverOptions | None = None, *, device: str | torch.device | None = None,
-          **overrides: Any) -> SolveResult:
+def solve(
+    depth: Any,
+    normal: Any,
+    image: Any,
+    K: Any,
+    conf_depth: Any,
+    conf_normal: Any = None,
+    options: SolverOptions | None = None,
+    *,
+    device: str | torch.device | None = None,
+    **overrides: Any,
+) -> SolveResult:
     """Refine depth and normals with the confidence-based iterative solver.
 
     Args:
@@ -292,18 +368,28 @@ def solve(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, conf_nor
     return numpy_result(res)
 
 
-def batch_of_one(depth, normal, image, K, conf_depth, conf_normal, device
-                 ) -> tuple[Tensor, Tensor | None, Tensor, Tensor, Tensor, Tensor | None]:
+def batch_of_one(
+    depth, normal, image, K, conf_depth, conf_normal, device
+) -> tuple[Tensor, Tensor | None, Tensor, Tensor, Tensor, Tensor | None]:
     """numpy inputs of :func:`solve` as torch batches of one, float64 if ``depth`` is, else float32."""
     dev = torch.device(device)
     dtype = torch.float64 if np.asarray(depth).dtype == np.float64 else torch.float32
-    return (map_tensor(depth, dev, dtype), None if normal is None else map_tensor(normal, dev, dtype),
-            map_tensor(image, dev, dtype), matrix_tensor(K, dev, dtype), map_tensor(conf_depth, dev, dtype),
-            None if conf_normal is None else map_tensor(conf_normal, dev, dtype))
+    return (
+        map_tensor(depth, dev, dtype),
+        None if normal is None else map_tensor(normal, dev, dtype),
+        map_tensor(image, dev, dtype),
+        matrix_tensor(K, dev, dtype),
+        map_tensor(conf_depth, dev, dtype),
+        None if conf_normal is None else map_tensor(conf_normal, dev, dtype),
+    )
 
 
 def numpy_result(res: SolveResult) -> SolveResult:
     """Batch item 0 of a torch :class:`SolveResult` as numpy ``(H, W)`` / ``(H, W, 3)`` arrays."""
-    return SolveResult(depth=res.depth[0, 0].cpu().numpy(), normal=res.normal[0].permute(1, 2, 0).cpu().numpy(),
-                       confidence=res.confidence[0, 0].cpu().numpy(),
-                       confidence_normal=res.confidence_normal[0, 0].cpu().numpy(), levels=res.levels)
+    return SolveResult(
+        depth=res.depth[0, 0].cpu().numpy(),
+        normal=res.normal[0].permute(1, 2, 0).cpu().numpy(),
+        confidence=res.confidence[0, 0].cpu().numpy(),
+        confidence_normal=res.confidence_normal[0, 0].cpu().numpy(),
+        levels=res.levels,
+    )

@@ -59,9 +59,19 @@ def propagate(depth_j: Tensor, normal_j: Tensor, ray_j: Tensor, ray_i: Tensor) -
     return d, ok
 
 
-def d_step(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, anchor_depth: Tensor,
-           anchor_conf: Tensor, rays: Tensor, K: Tensor, affinity: Tensor, offsets: Sequence[int],
-           alpha: float) -> tuple[Tensor, Tensor]:
+def d_step(
+    depth: Tensor,
+    normal: Tensor,
+    conf_d: Tensor,
+    conf_n: Tensor,
+    anchor_depth: Tensor,
+    anchor_conf: Tensor,
+    rays: Tensor,
+    K: Tensor,
+    affinity: Tensor,
+    offsets: Sequence[int],
+    alpha: float,
+) -> tuple[Tensor, Tensor]:
     """D-step: depth from the data term and the neighbours' planes (normals fixed).
 
     ``d_i ← (α c_i^a d̂_i + Σ_j c_d,j c_n,j w_ij d_{j→i}) / (α c_i^a + Σ_j c_d,j c_n,j w_ij)``
@@ -85,7 +95,7 @@ def d_step(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, anchor
     # normals fitted to noise): their depth, used only where nothing else has weight
     fb_num, fb_den, fb_vouch = torch.zeros_like(depth), torch.zeros_like(depth), torch.zeros_like(depth)
     for k, (dy, dx) in enumerate(neighbour_offsets(offsets)):
-        aff = affinity[:, k:k + 1]
+        aff = affinity[:, k : k + 1]
         d_j = shift(depth, dy, dx)
         d_ji, ok = propagate(d_j, shift(normal, dy, dx), rays + ray_step(K, dy, dx), rays)
         cw = shift(c_prod, dy, dx) * aff
@@ -105,14 +115,24 @@ def d_step(depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, anchor
     new = torch.where(use_fb, fb_num / torch.where(use_fb, fb_den, torch.ones_like(fb_den)), new)
     # a fallback fill is vouched for ten times less than a plane propagation
     vouch = torch.where(use_fb, 0.1 * fb_vouch, vouch)
-    support = torch.where(total > 0, vouch / torch.where(total > 0, total, torch.ones_like(total)),
-                          torch.zeros_like(total))
+    support = torch.where(
+        total > 0, vouch / torch.where(total > 0, total, torch.ones_like(total)), torch.zeros_like(total)
+    )
     return new, support.clamp(0, 1)
 
 
-def n_step(depth: Tensor, normal: Tensor, conf_d: Tensor, anchor_normal: Tensor, anchor_conf: Tensor,
-           rays: Tensor, K: Tensor, affinity: Tensor, offsets: Sequence[int], alpha: float
-           ) -> tuple[Tensor, Tensor]:
+def n_step(
+    depth: Tensor,
+    normal: Tensor,
+    conf_d: Tensor,
+    anchor_normal: Tensor,
+    anchor_conf: Tensor,
+    rays: Tensor,
+    K: Tensor,
+    affinity: Tensor,
+    offsets: Sequence[int],
+    alpha: float,
+) -> tuple[Tensor, Tensor]:
     """N-step: each normal by weighted local plane fitting (depths fixed), in closed form.
 
     Offsets are in units of the pixel footprint at ``i`` (``Δ · f / d_i``, docs/solver.md), so the
@@ -132,8 +152,15 @@ def n_step(depth: Tensor, normal: Tensor, conf_d: Tensor, anchor_normal: Tensor,
     prior = alpha * anchor_conf
     zero = torch.zeros_like(depth)
     ci = torch.where(valid, conf_d, zero)
-    new, _ = solve_slopes(prior + ci * S.s11, ci * S.s12, prior + ci * S.s22,
-                          prior * a_hat + ci * S.t1, prior * b_hat + ci * S.t2, normal, ray=rays)
+    new, _ = solve_slopes(
+        prior + ci * S.s11,
+        ci * S.s12,
+        prior + ci * S.s22,
+        prior * a_hat + ci * S.t1,
+        prior * b_hat + ci * S.t2,
+        normal,
+        ray=rays,
+    )
     new = torch.where(valid, new, normal)
     mean_j = torch.where(S.total > 0, S.weight / torch.where(S.total > 0, S.total, torch.ones_like(S.total)), zero)
     # a fit across a depth edge must not lend its plane to the D-step

@@ -90,8 +90,10 @@ def _strips(h: int, rows: int = STRIP_ROWS) -> list[tuple[int, int]]:
 
 def _downsample_strips(d, n, cd, cn, img, K):
     """``pyramid.downsample`` in even-height row strips (exact: pooling is 2x2-local)."""
-    parts = [downsample(d[..., a:b, :], n[..., a:b, :], cd[..., a:b, :], cn[..., a:b, :], img[..., a:b, :], K)
-             for a, b in _strips(d.shape[-2])]
+    parts = [
+        downsample(d[..., a:b, :], n[..., a:b, :], cd[..., a:b, :], cn[..., a:b, :], img[..., a:b, :], K)
+        for a, b in _strips(d.shape[-2])
+    ]
     cat = [torch.cat([p[i] for p in parts], -2) for i in range(5)]
     return (*cat, parts[0][5])
 
@@ -112,16 +114,34 @@ def _estimate_normals_tiled(d, cd, img, K, offsets, sigma_spatial, sigma_color, 
     cn = torch.empty_like(d)
     for y0, y1, x0, x1 in _tiles(h, w, core):
         a0, a1, b0, b1 = max(0, y0 - o), min(h, y1 + o), max(0, x0 - o), min(w, x1 + o)
-        nn, cc, _ = _initial_normals(_crop(d, a0, a1, b0, b1), _crop(cd, a0, a1, b0, b1), _crop(img, a0, a1, b0, b1),
-                                     _shift_K(K, b0, a0), offsets, sigma_spatial, sigma_color, backend)
-        n[..., y0:y1, x0:x1] = nn[..., y0 - a0:y1 - a0, x0 - b0:x1 - b0]
-        cn[..., y0:y1, x0:x1] = cc[..., y0 - a0:y1 - a0, x0 - b0:x1 - b0]
+        nn, cc, _ = _initial_normals(
+            _crop(d, a0, a1, b0, b1),
+            _crop(cd, a0, a1, b0, b1),
+            _crop(img, a0, a1, b0, b1),
+            _shift_K(K, b0, a0),
+            offsets,
+            sigma_spatial,
+            sigma_color,
+            backend,
+        )
+        n[..., y0:y1, x0:x1] = nn[..., y0 - a0 : y1 - a0, x0 - b0 : x1 - b0]
+        cn[..., y0:y1, x0:x1] = cc[..., y0 - a0 : y1 - a0, x0 - b0 : x1 - b0]
     return n, cn
 
 
-def solve_tiled(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, conf_normal: Any = None,
-                options: SolverOptions | None = None, *, max_memory_bytes: int | float | None = None,
-                tile: int | None = None, **overrides: Any) -> SolveResult:
+def solve_tiled(
+    depth: Any,
+    normal: Any,
+    image: Any,
+    K: Any,
+    conf_depth: Any,
+    conf_normal: Any = None,
+    options: SolverOptions | None = None,
+    *,
+    max_memory_bytes: int | float | None = None,
+    tile: int | None = None,
+    **overrides: Any,
+) -> SolveResult:
     """:func:`idnrefine.solver.solve` within ``max_memory_bytes`` (default: half the available RAM).
 
     Same arguments and results as ``solve`` (numpy ``(H, W)`` / ``(H, W, 3)`` or torch ``B = 1``
@@ -131,14 +151,21 @@ def solve_tiled(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, co
     """
     opt = with_overrides(options, SolverOptions, overrides)
     iterations, offsets, levels, reach = opt.iterations, tuple(opt.offsets), opt.levels, opt.reach
-    alpha, sigma_spatial, sigma_color, anchor, decay = opt.alpha, opt.sigma_spatial, opt.sigma_color, opt.anchor, opt.decay
+    alpha, sigma_spatial, sigma_color, anchor, decay = (
+        opt.alpha,
+        opt.sigma_spatial,
+        opt.sigma_color,
+        opt.anchor,
+        opt.decay,
+    )
     prior_weight = opt.prior_weight
     if tile is not None and (tile < 2 or tile % 2):
         raise ValueError(f"tile must be an even size >= 2, got {tile}")
     numpy_in = not isinstance(depth, torch.Tensor)
     if numpy_in:
-        depth, normal, image, K, conf_depth, conf_normal = batch_of_one(depth, normal, image, K, conf_depth,
-                                                                        conf_normal, "cpu")
+        depth, normal, image, K, conf_depth, conf_normal = batch_of_one(
+            depth, normal, image, K, conf_depth, conf_normal, "cpu"
+        )
     if depth.dim() != 4 or depth.shape[0] != 1 or depth.shape[1] != 1:
         raise ValueError(f"solve_tiled takes one view: depth (1,1,H,W), got {tuple(depth.shape)}")
     if anchor not in ("current", "initial"):
@@ -153,11 +180,22 @@ def solve_tiled(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, co
     image = image.to(dtype)
     K = K.to(dtype)
     estimate = normal is None
-    depth, normal, conf_d, conf_n = _clean(depth.to(dtype), None if estimate else normal.to(dtype),
-                                           conf_depth.to(dtype), None if conf_normal is None else conf_normal.to(dtype))
+    depth, normal, conf_d, conf_n = _clean(
+        depth.to(dtype),
+        None if estimate else normal.to(dtype),
+        conf_depth.to(dtype),
+        None if conf_normal is None else conf_normal.to(dtype),
+    )
     o = max(int(x) for x in offsets)
-    kw: dict[str, Any] = dict(offsets=offsets, alpha=alpha, sigma_spatial=sigma_spatial, sigma_color=sigma_color,
-              anchor=anchor, decay=decay, backend=backend)
+    kw: dict[str, Any] = dict(
+        offsets=offsets,
+        alpha=alpha,
+        sigma_spatial=sigma_spatial,
+        sigma_color=sigma_color,
+        anchor=anchor,
+        decay=decay,
+        backend=backend,
+    )
 
     pyramid: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor] | None] = []
     d, n, cd, cn, img, k = depth, normal, conf_d, conf_n, image, K
@@ -169,8 +207,9 @@ def solve_tiled(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, co
             if core is None:
                 n, cn, _ = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color, backend)
             else:
-                n, cn = _estimate_normals_tiled(d, cd, img, k, offsets, sigma_spatial, sigma_color, core, o + 2,
-                                                 backend)
+                n, cn = _estimate_normals_tiled(
+                    d, cd, img, k, offsets, sigma_spatial, sigma_color, core, o + 2, backend
+                )
         assert n is not None and cn is not None  # estimated above, or given (then _clean set conf_n)
         pyramid.append((d, n, cd, cn, img, k))
         if levels is not None:
@@ -229,10 +268,13 @@ def solve_tiled(depth: Any, normal: Any, image: Any, K: Any, conf_depth: Any, co
     assert prior is not None  # the pyramid has at least one level
     d, n, cd, cn, _, _ = prior
     filled = d > 0
-    res = SolveResult(depth=torch.where(filled, d, torch.zeros_like(d)), normal=n,
-                      confidence=torch.where(filled, cd, torch.zeros_like(cd)).clamp(0, 1),
-                      confidence_normal=torch.where(filled, cn, torch.zeros_like(cn)).clamp(0, 1),
-                      levels=len(pyramid))
+    res = SolveResult(
+        depth=torch.where(filled, d, torch.zeros_like(d)),
+        normal=n,
+        confidence=torch.where(filled, cd, torch.zeros_like(cd)).clamp(0, 1),
+        confidence_normal=torch.where(filled, cn, torch.zeros_like(cn)).clamp(0, 1),
+        levels=len(pyramid),
+    )
     if not numpy_in:
         return res
     return numpy_result(res)
@@ -249,8 +291,9 @@ def _tile_pixels(h: int, w: int, budget: int, itemsize: int) -> int:
     return max(int((budget - fixed) / (TILE_BYTES_PER_PX * s)), 128 * 128)
 
 
-def plan(h: int, w: int, *, max_memory_bytes: int | float, options: SolverOptions | None = None,
-         itemsize: int = 4) -> dict[str, Any]:
+def plan(
+    h: int, w: int, *, max_memory_bytes: int | float, options: SolverOptions | None = None, itemsize: int = 4
+) -> dict[str, Any]:
     """The tile size ``solve_tiled`` would use for the finest level (for logs and tests)."""
     opt = options or SolverOptions()
     tile_px = _tile_pixels(h, w, int(max_memory_bytes), itemsize)
