@@ -16,7 +16,16 @@ import click
 
 from idnrefine import __version__
 from idnrefine.errors import IdnError
-from idnrefine.options import COLMAP_INPUTS, DEVICES, LAYOUTS, MAP_FORMATS, PREDICTORS, MvsOptions, RunOptions
+from idnrefine.options import (
+    COLMAP_INPUTS,
+    DEVICES,
+    LAYOUTS,
+    MAP_FORMATS,
+    PREDICTORS,
+    FusionOptions,
+    MvsOptions,
+    RunOptions,
+)
 
 
 class _Group(click.Group):
@@ -104,6 +113,7 @@ def _memory(value: str | None, workers: int) -> int | None:
 
 _RUN = RunOptions()
 _MVS = MvsOptions()
+_FUSE = FusionOptions()
 
 
 def _compose(*decorators: Callable) -> Callable:
@@ -270,12 +280,28 @@ def colmap_cmd(workspace: str, out: str, input_: str, **run: Any) -> None:
 @click.argument("workspace", type=click.Path(path_type=str))
 @click.option("-o", "--output", "mesh", required=True, type=click.Path(path_type=str), help="Mesh (.ply).")
 @click.option("--points", type=click.Path(path_type=str), default=None, help="Also write the point cloud (.ply).")
-@click.option("--voxel-size", type=float, default=None, help="Default: 2 px footprints at the median depth.")
-@click.option("--trunc-voxels", type=float, default=5.0, show_default=True, help="Truncation in voxels.")
-@click.option("--max-depth", type=float, default=None, help="Default: 1.05 x the 99th depth percentile.")
-@click.option("--min-confidence", type=float, default=0.0, show_default=True, help="Skip pixels below it.")
+@click.option(
+    "--voxel-size",
+    type=float,
+    default=_FUSE.voxel_size,
+    help=f"Default: {_FUSE.voxel_pixels:g} px footprints at the median depth.",
+)
+@click.option("--trunc-voxels", type=float, default=_FUSE.trunc_voxels, show_default=True, help="Truncation in voxels.")
+@click.option("--max-depth", type=float, default=_FUSE.max_depth, help="Default: 1.05 x the 99th depth percentile.")
+@click.option(
+    "--min-confidence", type=float, default=_FUSE.min_confidence, show_default=True, help="Skip pixels below it."
+)
 @device_option
-def fuse_cmd(workspace, mesh, points, voxel_size, trunc_voxels, max_depth, min_confidence, device):
+def fuse_cmd(
+    workspace: str,
+    mesh: str,
+    points: str | None,
+    voxel_size: float | None,
+    trunc_voxels: float,
+    max_depth: float | None,
+    min_confidence: float,
+    device: str,
+) -> None:
     """TSDF-fuse an output workspace into a mesh."""
     _passive_omp()
     from pathlib import Path
@@ -284,17 +310,14 @@ def fuse_cmd(workspace, mesh, points, voxel_size, trunc_voxels, max_depth, min_c
 
     bar, progress = _progress_bar()
     try:
-        s = fuse_workspace(
-            workspace,
-            mesh,
-            points_path=points,
+        options = FusionOptions(
             voxel_size=voxel_size,
             trunc_voxels=trunc_voxels,
             max_depth=max_depth,
             min_confidence=min_confidence,
             device=device,
-            progress=progress,
-        )
+        ).check()
+        s = fuse_workspace(workspace, mesh, options, points_path=points, progress=progress)
     finally:
         bar.close()
     lo, hi = s["bounds"]["min"], s["bounds"]["max"]

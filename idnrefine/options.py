@@ -12,6 +12,7 @@ Which stage reads which class:
 * :class:`ConsistencyOptions` -> ``idnrefine.refine`` (hybrid confidence before the solver);
 * :class:`RunOptions` -> ``idnrefine.pipeline`` (the per-view runner of ``colmap`` and ``mvs``);
 * :class:`MvsOptions` -> ``idnrefine.pipeline``'s predictor stage (``idnrefine.mvs``);
+* :class:`FusionOptions` -> ``idnrefine.fusion`` (``idnrefine fuse``);
 * :class:`TrainOptions` -> ``idnrefine.mvs.train``.
 
 The plane sweep's own parameters are ``idnrefine.mvs.planesweep.PlaneSweepConfig`` and the
@@ -294,6 +295,42 @@ class MvsOptions:
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):
                 raise _bad("depth_range", f"must satisfy 0 < MIN < MAX, got {lo:g} {hi:g}")
         _one_of("layout", self.layout, LAYOUTS)
+        return self
+
+
+# ---------------------------------------------------------------------------------------- fusion
+
+
+@dataclass(frozen=True)
+class FusionOptions:
+    """TSDF fusion of an output workspace (``idnrefine fuse``; ``idnrefine.fusion.tsdf``).
+
+    Attributes:
+        voxel_size: voxel edge in scene units; None: ``voxel_pixels`` pixel footprints at the
+            median depth (at least the scene's extent / 2048).
+        trunc_voxels: truncation distance in voxels.
+        max_depth: ignore depth beyond this; None: 1.05 x the 99th percentile of the depth.
+        min_confidence: skip pixels whose confidence is below this.
+        voxel_pixels: pixel footprints per voxel of the automatic voxel size.
+        device: ``auto`` (CUDA where the open3d build has it), ``cpu`` or ``cuda``.
+    """
+
+    voxel_size: float | None = None
+    trunc_voxels: float = 5.0
+    max_depth: float | None = None
+    min_confidence: float = 0.0
+    voxel_pixels: float = 2.0
+    device: str = "auto"
+
+    def check(self) -> FusionOptions:
+        if self.voxel_size is not None:
+            _at_least("voxel_size", self.voxel_size, 1e-12, integer=False)
+        _at_least("trunc_voxels", self.trunc_voxels, 1.0, integer=False)
+        if self.max_depth is not None:
+            _at_least("max_depth", self.max_depth, 1e-12, integer=False)
+        _within("min_confidence", self.min_confidence, 0.0, 1.0)
+        _at_least("voxel_pixels", self.voxel_pixels, 1e-6, integer=False)
+        _one_of("device", self.device, DEVICES)
         return self
 
 

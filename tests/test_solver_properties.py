@@ -122,6 +122,7 @@ def test_confidence_is_higher_at_measurements_than_far_from_them():
     assert res.confidence[keep].mean() > res.confidence[~keep].mean()
 
 
+@pytest.mark.slow
 def test_gradcheck_float64():
     torch.manual_seed(0)
     h, w = 9, 11

@@ -111,7 +111,7 @@ def _scores_from_poses(scene: Scene, min_angle_deg: float, samples: int = 12) ->
 
 
 def select_source_views(
-    scene: Scene, num: int = 4, min_angle_deg: float = 1.0, names: list[str] | None = None
+    scene: Scene, *, num: int, min_angle_deg: float, names: list[str] | None = None
 ) -> dict[str, list[str]]:
     """Best source views for each target view, from the scene's own model.
 

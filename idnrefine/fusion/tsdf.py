@@ -22,11 +22,13 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from idnrefine.errors import IdnError
 from idnrefine.io.atomic import atomic_path, write_text_atomic
+from idnrefine.options import FusionOptions, with_overrides
 from idnrefine.records import Scene
 
 Progress = Callable[[str, int, int], None]
@@ -59,17 +61,14 @@ def _valid_depths(scene: Scene, min_confidence: float) -> np.ndarray:
     return np.concatenate(vals) if vals else np.zeros(0, np.float32)
 
 
-def choose_params(
-    scene: Scene,
-    *,
-    voxel_size: float | None = None,
-    trunc_voxels: float = 5.0,
-    max_depth: float | None = None,
-    min_confidence: float = 0.0,
-    voxel_pixels: float = 2.0,
-    device: str = "auto",
-) -> FusionParams:
-    """Fusion parameters from the scene's own scale (see the module docstring)."""
+def choose_params(scene: Scene, options: FusionOptions | None = None, **overrides: Any) -> FusionParams:
+    """Fusion parameters from the scene's own scale (see the module docstring).
+
+    ``options`` (:class:`~idnrefine.options.FusionOptions`) or any of its fields by name.
+    """
+    o = with_overrides(options, FusionOptions, overrides).check()
+    voxel_size, trunc_voxels, max_depth = o.voxel_size, o.trunc_voxels, o.max_depth
+    min_confidence, voxel_pixels, device = o.min_confidence, o.voxel_pixels, o.device
     d = _valid_depths(scene, min_confidence)
     if d.size == 0:
         raise IdnError("no valid depth to fuse (every pixel missing or below --min-confidence)", scene.root)
@@ -123,21 +122,13 @@ def _initial_blocks(pixels: int, device: str) -> int:
 
 
 def fuse_scene(
-    scene: Scene,
-    *,
-    voxel_size: float | None = None,
-    trunc_voxels: float = 5.0,
-    max_depth: float | None = None,
-    min_confidence: float = 0.0,
-    device: str = "auto",
-    progress: Progress | None = None,
-):
+    scene: Scene, options: FusionOptions | None = None, *, progress: Progress | None = None, **overrides: Any
+) -> tuple[Any, Any, FusionParams]:
     """Integrate every view's depth (and colour) into a TSDF and extract a mesh and a point cloud.
 
     Args:
         scene: views with ``depth`` (``confidence`` optional), ``image``, ``K``, ``cam_from_world``.
-        voxel_size, trunc_voxels, max_depth, min_confidence: see :func:`choose_params`.
-        device: ``auto``, ``cpu`` or ``cuda``.
+        options, overrides: :class:`~idnrefine.options.FusionOptions` (as :func:`choose_params`).
         progress: ``progress("fuse", done, total)``.
     Returns:
         ``(mesh, cloud, params)``: open3d legacy ``TriangleMesh``, ``PointCloud`` and the resolved
@@ -146,14 +137,7 @@ def fuse_scene(
     import open3d as o3d
     import open3d.core as o3c
 
-    p = choose_params(
-        scene,
-        voxel_size=voxel_size,
-        trunc_voxels=trunc_voxels,
-        max_depth=max_depth,
-        min_confidence=min_confidence,
-        device=device,
-    )
+    p = choose_params(scene, options, **overrides)
     dev = o3c.Device(p.device)
     cpu = o3c.Device("CPU:0")  # the intrinsics and poses stay on the host
     pixels = sum(v.height * v.width for v in scene.views)
@@ -192,15 +176,12 @@ def fuse_scene(
 def fuse_workspace(
     root: str | Path,
     mesh_path: str | Path,
+    options: FusionOptions | None = None,
     *,
     points_path: str | Path | None = None,
-    voxel_size: float | None = None,
-    trunc_voxels: float = 5.0,
-    max_depth: float | None = None,
-    min_confidence: float = 0.0,
-    device: str = "auto",
     images: list[str] | None = None,
     progress: Progress | None = None,
+    **overrides: Any,
 ) -> dict:
     """Fuse an output workspace of ours into a mesh (PLY, atomic) and a JSON summary beside it.
 
@@ -208,7 +189,7 @@ def fuse_workspace(
         root: an output workspace (``read_output_workspace``).
         mesh_path: where to write the mesh (``.ply``); the summary goes to ``mesh_path.with_suffix(".json")``.
         points_path: optionally also write the fused point cloud there.
-        others: see :func:`fuse_scene`.
+        options, overrides: :class:`~idnrefine.options.FusionOptions` (see :func:`choose_params`).
     Returns:
         the summary: vertices, triangles, bounds, parameters, seconds.
     """
@@ -223,15 +204,7 @@ def fuse_workspace(
     scene = read_output_workspace(root, images=images)
     if not scene.views:
         raise IdnError("output workspace has no refined views to fuse", root)
-    mesh, cloud, p = fuse_scene(
-        scene,
-        voxel_size=voxel_size,
-        trunc_voxels=trunc_voxels,
-        max_depth=max_depth,
-        min_confidence=min_confidence,
-        device=device,
-        progress=progress,
-    )
+    mesh, cloud, p = fuse_scene(scene, options, progress=progress, **overrides)
     nv, nt = len(mesh.vertices), len(mesh.triangles)
     if nv == 0:
         raise IdnError("fusion produced an empty mesh (try a larger --voxel-size or a lower --min-confidence)", root)

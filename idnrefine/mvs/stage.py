@@ -25,6 +25,7 @@ from idnrefine.errors import IdnError
 from idnrefine.mvs.depth_range import auto_depth_range, range_candidates
 from idnrefine.mvs.prediction import Prediction, Predictor
 from idnrefine.mvs.views import select_sources
+from idnrefine.options import MVS_CONSISTENCY
 from idnrefine.records import Scene, View
 from idnrefine.resample import match_size
 from idnrefine.tensors import map_tensor, matrix_tensor
@@ -193,7 +194,9 @@ def plan_views(
         if use_points:
             # shared sparse points with a triangulation angle: the confidence layer's selector
             hinted = dataclasses.replace(scene, views=[_with_range_hint(v, ranges.get(v.name)) for v in scene.views])
-            got = select_source_views(hinted, num=matching_views, names=names)
+            got = select_source_views(
+                hinted, num=matching_views, min_angle_deg=MVS_CONSISTENCY.min_angle_deg, names=names
+            )
         else:
             got = {
                 n: select_sources(
