@@ -231,7 +231,27 @@ def _run_options(
     ).check()
 
 
+def _listed(d: dict, what: str, limit: int = 4) -> list[str]:
+    names = list(d)
+    lines = [f"note: {n}: {d[n]}{what}" for n in names[:limit]]
+    if len(names) > limit:
+        lines.append(f"note: and {len(names) - limit} more views{what} (summary.json lists them)")
+    return lines
+
+
 def _run_summary(s: dict, out: str) -> None:
+    for line in (
+        _listed(s.get("fallback") or {}, ": refined from its SfM points instead")
+        + _listed(s.get("unusable") or {}, ": skipped")
+        + _listed({n: "its input changed since it was written" for n in s.get("redone_changed") or []}, ": redone")
+    ):
+        click.echo(line, err=True)
+    bad = s.get("implausible") or {}
+    if bad:
+        click.echo(
+            f"note: dropped {sum(bad.values())} implausible depths (far outside the scene's range) in {len(bad)} views",
+            err=True,
+        )
     click.echo(
         f"{len(s['targets'])} views ({len(s['refined'])} refined, {len(s['already_done'])} already done)"
         + (f" with {s['predictor']}" if s.get("predictor") else "")

@@ -22,6 +22,7 @@ here prints: long work reports through ``progress(stage, done, total)``.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -288,6 +289,121 @@ def _run_jobs(jobs: Sequence[Any], options: RunOptions, on_done: Callable[[str, 
         parallel.run_local(jobs, options.workers, run_job, on_done=on_done)
 
 
+# ------------------------------------------------------------------------------ resume checks
+
+
+def input_fingerprint(src: RunInput) -> str:
+    """Content fingerprint of what every view of the input shares: the model or the pose files.
+
+    COLMAP: the sparse model's files. Posed folders: every file in the folder and its first level of
+    subfolders except images and depth maps (poses, intrinsics, camera lists); the images are
+    fingerprinted per view (:func:`view_fingerprint`).
+    """
+    from idnrefine.io.workspace import file_fingerprint
+
+    root = Path(src.path)
+    if src.command == "colmap" or src.layout == "colmap":
+        from idnrefine.io.colmap import find_model
+
+        try:
+            model = find_model(root)
+        except IdnError:
+            model = None
+        if model is not None:
+            return file_fingerprint(*sorted(p for p in model.iterdir() if p.is_file()))
+    skip = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr", ".npy", ".pfm", ".bin"}
+    files = [
+        p for p in sorted(root.glob("*")) + sorted(root.glob("*/*")) if p.is_file() and p.suffix.lower() not in skip
+    ]
+    return file_fingerprint(*files)
+
+
+def view_fingerprint(view: View, src: RunInput) -> str:
+    """Content fingerprint of one view's own inputs: its image and, for dense COLMAP input, its maps."""
+    from idnrefine.io.workspace import file_fingerprint
+
+    paths: list[Path | None] = [view.image_path]
+    map_type = view.meta.get("map_type")
+    if src.command == "colmap" and map_type:
+        stereo = Path(src.path) / "stereo"
+        paths += [
+            stereo / "depth_maps" / f"{view.name}.{map_type}.bin",
+            stereo / "normal_maps" / f"{view.name}.{map_type}.bin",
+        ]
+    return file_fingerprint(*paths) + f":{view.meta.get('input')}"
+
+
+def _identity(src: RunInput, o: RunOptions, m: MvsOptions | None, consistency: ConsistencyOptions) -> dict:
+    """What a resumed run must share with the run that wrote the workspace (the manifest's core)."""
+    from idnrefine.io.workspace import file_fingerprint
+
+    shaping: dict[str, Any] = {
+        "command": src.command,
+        "input_mode": src.input,
+        "max_image_size": o.max_image_size,
+        "num_source_views": o.num_source_views,
+        "solver": as_dict(o.solver),
+        "consistency": as_dict(consistency),
+    }
+    if m is not None:
+        mv = as_dict(m)
+        mv["weights"] = None if m.weights is None else file_fingerprint(m.weights)
+        shaping["mvs"] = mv
+    return {
+        "input": {"path": str(Path(src.path).resolve()), "fingerprint": input_fingerprint(src)},
+        "options": json.loads(json.dumps(shaping)),
+    }
+
+
+def _differences(old: dict, new: dict, prefix: str = "") -> list[str]:
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += _differences(a, b, f"{prefix}{k}.")
+        elif a != b:
+            out.append(f"{prefix}{k}")
+    return out
+
+
+def check_output(out: Path, ws: Path, identity: dict, overwrite: bool) -> dict:
+    """The manifest to write, or IdnError when ``out`` holds another run's output (or foreign files).
+
+    A workspace is resumed only when its manifest names the same input (path and content
+    fingerprint) and the same result-shaping options; otherwise the run stops with one line that
+    says how to go on. ``--overwrite`` starts the workspace afresh.
+    """
+    from idnrefine import __version__
+    from idnrefine.io.workspace import WorkspaceLayout, is_workspace_like
+
+    if ws.exists() and out.exists() and out.resolve() == ws.resolve():
+        raise IdnError("output folder must differ from the input", out)
+    if ws.is_dir() and (out.resolve() == ws.resolve() or ws.resolve() in out.resolve().parents):
+        raise IdnError(f"output folder is inside the input {ws}; choose an -o outside it", out)
+    if out.exists() and not out.is_dir():
+        raise IdnError("output exists and is not a folder", out)
+    fresh = {"tool": "idnrefine", "version": __version__, **identity, "views": {}}
+    if overwrite:
+        return fresh
+    if not is_workspace_like(out):
+        raise IdnError(
+            "not empty and not an idnrefine output workspace (no manifest.json); choose another -o, "
+            "or --overwrite to write into it anyway",
+            out,
+        )
+    old = WorkspaceLayout(out).read_manifest()
+    if old is None:
+        return fresh
+    diff = _differences({"input": old.get("input"), "options": old.get("options")}, identity)
+    if diff:
+        raise IdnError(
+            f"holds the output of another input or other options ({', '.join(diff[:4])}"
+            f"{', ...' if len(diff) > 4 else ''} differ); use --overwrite to replace it, or another -o",
+            out,
+        )
+    return {**fresh, "views": dict(old.get("views") or {})}
+
+
 # ---------------------------------------------------------------------------------------- run
 
 
@@ -306,6 +422,11 @@ def run_views(
     predictor: Any = None,
 ) -> dict:
     """Refine the target views of ``src`` into the output workspace ``out`` (module doc).
+
+    Everything is checked before anything is written: the options, the input (every view's maps,
+    a view that cannot be used is named), and the output (a workspace of another input or other
+    options is refused, a second concurrent run too). A resumed run redoes views whose inputs
+    changed since they were written.
 
     Args:
         src: the input (:class:`RunInput`).
@@ -327,8 +448,8 @@ def run_views(
     is_mvs = src.command == "mvs"
     m = (mvs or MvsOptions()).check() if is_mvs else None
     ws, out = Path(src.path), Path(out)
-    if ws.exists() and out.exists() and out.resolve() == ws.resolve():
-        raise IdnError("output folder must differ from the input", out)
+    if not ws.exists():
+        raise IdnError("input not found", ws)
     dev = resolve_device(o.device)
     say = progress or _noop
 
@@ -338,23 +459,87 @@ def run_views(
     if is_mvs and len(scene.views) < 2:
         raise IdnError("multi-view stereo needs at least two posed images", ws)
     targets = [v.name for v in select_targets(scene, o.images, o.every)]
+    predictor_obj = predictor
     if is_mvs and predictor is None:
         from idnrefine.mvs.predictor import load_predictor
 
         assert m is not None
         predictor_obj = load_predictor(m, device=dev)  # a bad checkpoint fails before anything is written
-    else:
-        predictor_obj = predictor
     consistency = o.consistency or (MVS_CONSISTENCY if is_mvs else COLMAP_CONSISTENCY)
-    if not is_mvs:
-        src = dataclasses.replace(src, input=str(scene.meta.get("input") or "sparse"))
 
+    # a view without any usable depth cannot be refined: named, skipped; a run refining nothing fails
+    unusable: dict[str, str] = {}
+    if not is_mvs:
+        for n in targets:
+            d = scene.view(n).depth
+            if d is None or not np.any(np.isfinite(d) & (d > 0)):
+                why = scene.view(n).meta.get("fallback")
+                unusable[n] = f"{why}, and no SfM point projects into it" if why else "no valid depth and no SfM point"
+        if unusable and len(unusable) == len(targets):
+            first = next(iter(unusable))
+            raise IdnError(
+                f"no view has usable depth ({first}: {unusable[first]}"
+                f"{f'; and {len(unusable) - 1} more' if len(unusable) > 1 else ''})",
+                ws,
+            )
+        targets = [n for n in targets if n not in unusable]
+
+    identity = _identity(src, o, m, consistency)
+    manifest = check_output(out, ws, identity, o.overwrite)
+    fingerprints = {n: view_fingerprint(scene.view(n), src) for n in targets}
     ow = OutputWorkspace(out, overwrite=o.overwrite)
-    todo = [n for n in targets if o.overwrite or not ow.is_done(n)]
+    with ow.lock():
+        summary = _run_locked(
+            src,
+            ow,
+            scene,
+            targets,
+            fingerprints,
+            manifest,
+            o,
+            m,
+            consistency,
+            dev,
+            say,
+            predictor,
+            predictor_obj,
+            progress,
+        )
+    summary["unusable"] = unusable
+    summary["seconds"] = round(time.perf_counter() - t0, 3)
+    ow.write_summary(summary)
+    return summary
+
+
+def _run_locked(
+    src: RunInput,
+    ow: Any,
+    scene: Scene,
+    targets: list[str],
+    fingerprints: dict[str, str],
+    manifest: dict,
+    o: RunOptions,
+    m: MvsOptions | None,
+    consistency: ConsistencyOptions,
+    dev: Any,
+    say: Progress,
+    predictor: Any,
+    predictor_obj: Any,
+    progress: Progress | None,
+) -> dict:
+    """:func:`run_views` once the workspace is checked and locked."""
+    is_mvs = m is not None
+    out = ow.root
+    done_before = manifest["views"]
+    # done: all files present and written from the same input; changed inputs are redone
+    changed = [n for n in targets if ow.is_done(n) and done_before.get(n) != fingerprints[n]]
+    todo = [n for n in targets if o.overwrite or not ow.is_done(n) or n in changed]
     skipped = [n for n in targets if n not in set(todo)]
+    ow.overwrite = o.overwrite or bool(changed)
     per_view_extra: dict[str, dict] = {}
     predictions: dict[str, dict[str, np.ndarray]] = {}
     seconds_predict: list[float] = []
+    ow.write_manifest(manifest)
 
     say("select", 0, 1)
     if is_mvs:
@@ -386,6 +571,7 @@ def run_views(
         )
     say("select", 1, 1)
 
+    predictor_name = None
     if is_mvs:
         assert m is not None
         need = [n for n in plan.sources if o.overwrite or ow.load_prediction(n) is None]
@@ -414,10 +600,8 @@ def run_views(
         from idnrefine.mvs.predictor import predictor_name as _pname
 
         predictor_name = getattr(predictor, "name", None) or _pname(m)
-    else:
-        predictor_name = None
 
-    # the PNG scale: the workspace's own on resume, else from this run's input depths
+    # the PNG scale: the workspace's own on resume, else from this run's (plausible) input depths
     depth_scale = None if o.overwrite else ow.read_depth_scale()
     if depth_scale is None:
         depth_scale = png_depth_scale(
@@ -440,6 +624,9 @@ def run_views(
     def finished(name: str, stats: dict) -> None:
         per_view[name] = {**per_view_extra.get(name, {}), **stats}
         refined.append(name)
+        # after its files: a view counts as done from this input only once they are all written
+        manifest["views"][name] = fingerprints[name]
+        ow.write_manifest(manifest)
         say("view", len(skipped) + len(refined), n_targets)
 
     if o.scheduler is None and o.workers == 1:
@@ -466,11 +653,12 @@ def run_views(
         refined.sort(key=targets.index)
 
     rows = list(per_view.values())
-    summary = {
+    fallback = {n: r for n, r in (scene.meta.get("fallback") or {}).items() if n in set(targets)}
+    return {
         "command": src.command,
         "version": __version__,
         "input": {
-            "path": str(ws),
+            "path": str(src.path),
             "kind": "mvs" if is_mvs else scene.meta.get("input"),
             "map_type": scene.meta.get("map_type"),
             "layout": scene.meta.get("layout"),
@@ -484,17 +672,17 @@ def run_views(
         "targets": targets,
         "refined": refined,
         "already_done": skipped,
+        "redone_changed": changed,
+        "fallback": fallback,
+        "implausible": {n: c for n, c in (scene.meta.get("implausible") or {}).items() if n in set(targets)},
         "coverage_before": _mean(rows, "coverage_before"),
         "coverage_after": _mean(rows, "coverage_after"),
         "mean_confidence": _mean(rows, "mean_confidence"),
         "rejected": _mean(rows, "rejected"),
         "seconds_per_view": _mean([per_view[n] for n in refined], "seconds"),
         "seconds_predict_per_view": float(np.mean(seconds_predict)) if seconds_predict else None,
-        "seconds": round(time.perf_counter() - t0, 3),
         "per_view": per_view,
     }
-    ow.write_summary(summary)
-    return summary
 
 
 def run_colmap(

@@ -116,11 +116,15 @@ def test_dense_missing_and_size_mismatch(colmap_ws):
     add_dense(ws, truth, "geometric")
     write_array(ws / "stereo" / "depth_maps" / "002.png.geometric.bin", np.ones((10, 10), np.float32))
     with pytest.raises(IdnError, match="002.png.geometric.bin.*image is 64x48"):
-        read_colmap(ws)
+        read_colmap(ws, input="dense")
+    # auto: that view alone falls back to its SfM points, and says why
+    s = read_colmap(ws)
+    assert s.meta["input"] == "mixed" and list(s.meta["fallback"]) == ["002.png"]
+    assert "image is 64x48" in s.view("002.png").meta["fallback"] and s.view("000.png").meta["input"] == "dense"
     p = ws / "stereo" / "depth_maps" / "002.png.geometric.bin"
     p.write_bytes(b"64&48&1&" + b"\0" * 100)
     with pytest.raises(IdnError, match="truncated"):
-        read_colmap(ws)
+        read_colmap(ws, input="dense")
 
 
 def test_images_subset_and_unknown(colmap_ws):

@@ -47,6 +47,7 @@ from idnrefine.errors import IdnError
 from idnrefine.geometry import face_camera, project_world
 from idnrefine.io import colmap_dense
 from idnrefine.io.maps import check_shape, clean
+from idnrefine.io.names import safe_name
 from idnrefine.records import Scene, View
 from idnrefine.tensors import map_tensor, matrix_tensor
 
@@ -210,13 +211,63 @@ def _dense_paths(ws: Path, name: str, map_type: str) -> tuple[Path, Path]:
     )
 
 
-def _choose_map_type(ws: Path, names: Sequence[str]) -> str | None:
-    """``"geometric"`` if every view has a geometric depth map, else ``"photometric"`` if every
-    view has a photometric one, else None."""
-    for t in ("geometric", "photometric"):
-        if names and all(_dense_paths(ws, n, t)[0].is_file() for n in names):
-            return t
-    return None
+#: dense depth beyond [near / PLAUSIBLE_FACTOR, far x PLAUSIBLE_FACTOR] of the view's own SfM points
+#: (1st / 99th percentile of their depths) is not a measurement of this scene: 1e30 or 1e-30 written
+#: by a broken stereo run, or random data under a valid header. Such pixels are dropped (counted).
+PLAUSIBLE_FACTOR = 10.0
+#: a dense map keeping fewer usable pixels than this share cannot be refined
+MIN_USABLE_SHARE = 1e-3
+#: ... nor one where more than this share of its positive depths is implausible (it is not depth)
+MAX_IMPLAUSIBLE_SHARE = 0.5
+
+
+def plausible_range(view: View, scene: Scene) -> tuple[float, float] | None:
+    """``(low, high)`` depth a dense map of ``view`` may hold, from the SfM points it sees.
+
+    The view's own points where it has at least 10, else every model point in front of it and
+    inside its image; None where fewer than 10 such points exist (then nothing is judged).
+    """
+    if scene.points is None or len(scene.points) == 0:
+        return None
+    ids = np.asarray(view.point_ids if view.point_ids is not None else [], np.int64)
+    pts = scene.points[ids] if len(ids) >= 10 else scene.points
+    uv, z = project_world(pts, view.K, view.cam_from_world)
+    with np.errstate(invalid="ignore"):
+        ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < view.width) & (uv[:, 1] >= 0) & (uv[:, 1] < view.height)
+    if ok.sum() < 10:
+        return None
+    lo, hi = np.percentile(z[ok], [1, 99])
+    return float(lo) / PLAUSIBLE_FACTOR, float(hi) * PLAUSIBLE_FACTOR
+
+
+def _dense_depth(view: View, scene: Scene, path: Path) -> tuple[np.ndarray, str | None, int]:
+    """A dense depth map checked for this view: ``(depth, problem or None, implausible pixels)``."""
+    raw = colmap_dense.read_array(path)
+    if raw.ndim != 2:
+        raise IdnError(f"depth map has {raw.shape[2]} channels, expected 1", path)
+    depth = clean(raw, "depth")
+    check_shape(depth, view.image.shape[:2], path, "depth map")
+    positive = depth > 0
+    n_pos = int(positive.sum())
+    rng = plausible_range(view, scene)
+    n_bad = 0
+    if rng is not None and n_pos:
+        bad = positive & ((depth < rng[0]) | (depth > rng[1]))
+        n_bad = int(bad.sum())
+        depth[bad] = 0.0
+        if n_bad > MAX_IMPLAUSIBLE_SHARE * n_pos:
+            return (
+                depth,
+                (
+                    f"{100 * n_bad / n_pos:.0f} % of its depths lie outside the scene's range "
+                    f"[{rng[0]:.3g}, {rng[1]:.3g}] (from its SfM points): not a depth map of this view"
+                ),
+                n_bad,
+            )
+    usable = float((depth > 0).mean())
+    if usable < MIN_USABLE_SHARE:
+        return depth, f"has almost no valid depth ({100 * usable:.2f} % of pixels)", n_bad
+    return depth, None, n_bad
 
 
 def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool = True) -> tuple[Scene, Path]:
@@ -228,7 +279,7 @@ def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool
         raise IdnError("COLMAP model has no registered images", model_dir)
     if require_points and rec.num_points3D() == 0:
         raise IdnError("COLMAP model has no 3D points", model_dir)
-    by_name = {im.name: im for im in reg}
+    by_name = {safe_name(im.name, model_dir): im for im in reg}
     if images is not None:
         unknown = [n for n in images if n not in by_name]
         if unknown:
@@ -300,56 +351,73 @@ def read_colmap(workspace: str | Path, input: str = "auto", images: Sequence[str
             ``images/`` and a sparse model (see the module docstring for where it is looked for).
         input: ``"dense"`` (COLMAP depth/normal maps, geometric preferred, else photometric),
             ``"sparse"`` (depth + confidence projected from the SfM points, :func:`sparse_depth`)
-            or ``"auto"`` (dense when every selected image has a dense depth map, else sparse).
+            or ``"auto"``: per view, its dense map where it has a usable one, else its SfM points
+            (``View.meta["fallback"]`` and ``Scene.meta["fallback"]`` say why).
         images: image names to keep (default: all registered images).
     Returns:
         Scene with views sorted by name: ``image`` uint8 RGB, ``K``, ``cam_from_world``,
         ``point_ids`` (indices into ``Scene.points``, 0..N-1 in ascending COLMAP point id) and
         ``depth``/``normal`` (dense; NaN/inf/negative depth set to 0 = missing) or
         ``depth``/``confidence`` (sparse). ``Scene.points`` ``(N, 3)``, ``point_track_lengths``,
-        ``point_errors`` (px) are filled; ``Scene.meta`` and each ``View.meta`` carry
-        ``"input"`` and, for dense, ``"map_type"``. A missing normal map leaves ``normal`` None.
+        ``point_errors`` (px) are filled; each ``View.meta`` carries ``"input"`` (``dense`` or
+        ``sparse``) and, for dense, ``"map_type"``; ``Scene.meta["input"]`` is ``dense``, ``sparse``
+        or ``mixed``. Dense depth outside the view's plausible range (:func:`plausible_range`) is
+        dropped and counted in ``Scene.meta["implausible"]``. A missing normal map leaves ``normal`` None.
     Raises:
         IdnError: missing folder/model/image/map, corrupt model or map, a model with no images
             or no points, distorted cameras, unknown image names, maps whose size differs from
-            the image.
+            the image; with ``input="dense"`` also a missing, corrupt or unusable dense map.
     """
     if input not in ("auto", "dense", "sparse"):
         raise ValueError(f"input must be 'auto', 'dense' or 'sparse', got {input!r}")
     ws = Path(workspace)
     scene, _ = _model_views(ws, images)
-    names = [v.name for v in scene.views]
-    map_type = None
-    if input in ("auto", "dense"):
-        map_type = _choose_map_type(ws, names)
-        if map_type is None and input == "dense":
-            missing = next(
-                (
-                    n
-                    for n in names
-                    if not _dense_paths(ws, n, "geometric")[0].is_file()
-                    and not _dense_paths(ws, n, "photometric")[0].is_file()
-                ),
-                names[0],
-            )
-            raise IdnError(
-                f"no dense depth map (geometric or photometric) for image {missing!r}", ws / "stereo" / "depth_maps"
-            )
-    kind = "dense" if map_type is not None else "sparse"
-    scene.meta["input"] = kind
-    if map_type:
-        scene.meta["map_type"] = map_type
+    fallback: dict[str, str] = {}
+    implausible: dict[str, int] = {}
     for view in scene.views:
-        view.meta["input"] = kind
-        if map_type:
-            dpath, npath = _dense_paths(ws, view.name, map_type)
-            view.depth = clean(colmap_dense.read_array(dpath), "depth")
-            check_shape(view.depth, view.image.shape[:2], dpath, "depth map")
-            if npath.is_file():
-                view.normal = read_normal_map(npath, view.K, view.image.shape[:2])
-            view.meta["map_type"] = map_type
-        else:
+        reason = None
+        if input != "sparse":
+            # geometric (filtered by COLMAP) where it exists, else photometric
+            found = next((t for t in ("geometric", "photometric") if _dense_paths(ws, view.name, t)[0].is_file()), None)
+            if found is None:
+                if input == "dense":
+                    raise IdnError(
+                        f"no dense depth map (geometric or photometric) for image {view.name!r}",
+                        ws / "stereo" / "depth_maps",
+                    )
+                reason = "no dense depth map"
+            else:
+                dpath, npath = _dense_paths(ws, view.name, found)
+                try:
+                    depth, problem, n_bad = _dense_depth(view, scene, dpath)
+                except IdnError as exc:
+                    if input == "dense":
+                        raise
+                    depth, problem, n_bad = None, str(exc), 0
+                if problem is not None and input == "dense":
+                    raise IdnError(problem, dpath)
+                if problem is not None:
+                    reason = problem if depth is None else f"{dpath.name} {problem}"
+                else:
+                    view.depth = depth
+                    if n_bad:
+                        implausible[view.name] = n_bad
+                    if npath.is_file():
+                        view.normal = read_normal_map(npath, view.K, view.image.shape[:2])
+                    view.meta.update(input="dense", map_type=found)
+        if input == "sparse" or reason is not None:
             view.depth, view.confidence = sparse_depth(view, scene)
+            view.meta["input"] = "sparse"
+            if reason is not None:
+                view.meta["fallback"] = reason
+                fallback[view.name] = reason
+    kinds = {v.meta["input"] for v in scene.views}
+    scene.meta["input"] = kinds.pop() if len(kinds) == 1 else "mixed"
+    types = sorted({v.meta["map_type"] for v in scene.views if "map_type" in v.meta})
+    if types:
+        scene.meta["map_type"] = types[0] if len(types) == 1 else "mixed"
+    scene.meta["fallback"] = fallback
+    scene.meta["implausible"] = implausible
     return scene
 
 

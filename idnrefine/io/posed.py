@@ -50,6 +50,7 @@ from idnrefine.geometry import scale_intrinsics
 from idnrefine.io.atomic import write_bytes_atomic, write_text_atomic
 from idnrefine.io.colmap import read_image
 from idnrefine.io.maps import check_shape, load_map, save_map
+from idnrefine.io.names import safe_name
 from idnrefine.records import Scene, View
 
 LAYOUTS = ("idn", "deepvideomvs", "scannet", "tum")
@@ -431,4 +432,7 @@ def read_posed(folder: str | Path, layout: str = "auto", frames: Sequence[str | 
     elif not folder.is_dir():
         raise IdnError("posed-image folder not found", folder)
     reader = {"idn": _read_idn, "deepvideomvs": _read_deepvideomvs, "scannet": _read_scannet, "tum": _read_tum}[layout]
-    return reader(folder, frames)
+    scene = reader(folder, frames)
+    for v in scene.views:  # output files are named after the views
+        v.name = safe_name(v.name, folder)
+    return scene

@@ -33,11 +33,13 @@ last, marks a finished view.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 import tempfile
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 
 import cv2
@@ -49,6 +51,7 @@ from idnrefine.io import colmap_dense
 from idnrefine.io.atomic import write_bytes_atomic, write_text_atomic
 from idnrefine.io.colmap import _model_views, read_normal_map
 from idnrefine.io.maps import check_shape, clean, save_map
+from idnrefine.io.names import inside
 from idnrefine.io.preview import (
     STRIP_MAX_WIDTH,
     colorize_confidence,
@@ -61,6 +64,10 @@ from idnrefine.io.preview import (
 from idnrefine.options import MAP_FORMATS
 from idnrefine.records import Scene
 
+#: what produced the workspace: input identity, shaping options, per-view input fingerprints
+MANIFEST = "manifest.json"
+#: held (flock) while a run writes the workspace
+LOCK = ".idnrefine.lock"
 _KIND_SUFFIX = {"png": ".png", "exr": ".exr", "npy": ".npy", "pfm": ".pfm"}
 
 
@@ -130,20 +137,27 @@ class WorkspaceLayout:
         self.root = Path(root)
 
     # --------------------------------------------------------------------------- paths
+    # every path named after a view goes through _at: a view name can never leave the workspace
+    def _at(self, *parts: str) -> Path:
+        return inside(self.root, self.root.joinpath(*parts))
+
+    def image_path(self, name: str) -> Path:
+        return self._at("images", name)
+
     def depth_path(self, name: str) -> Path:
-        return self.root / "stereo" / "depth_maps" / f"{name}.geometric.bin"
+        return self._at("stereo", "depth_maps", f"{name}.geometric.bin")
 
     def normal_path(self, name: str) -> Path:
-        return self.root / "stereo" / "normal_maps" / f"{name}.geometric.bin"
+        return self._at("stereo", "normal_maps", f"{name}.geometric.bin")
 
     def confidence_path(self, name: str) -> Path:
-        return self.root / "stereo" / "confidence_maps" / f"{name}.bin"
+        return self._at("stereo", "confidence_maps", f"{name}.bin")
 
     def preview_path(self, name: str, what: str | None = None) -> Path:
-        return self.root / "previews" / (f"{name}.png" if what is None else f"{name}.{what}.png")
+        return self._at("previews", f"{name}.png" if what is None else f"{name}.{what}.png")
 
     def map_path(self, name: str, kind: str, fmt: str) -> Path:
-        return self.root / "maps" / f"{name}.{kind}{_KIND_SUFFIX[fmt]}"
+        return self._at("maps", f"{name}.{kind}{_KIND_SUFFIX[fmt]}")
 
     def format_note_path(self) -> Path:
         return self.root / "maps" / "format.json"
@@ -151,8 +165,14 @@ class WorkspaceLayout:
     def summary_path(self) -> Path:
         return self.root / "summary.json"
 
+    def manifest_path(self) -> Path:
+        return self.root / MANIFEST
+
+    def lock_path(self) -> Path:
+        return self.root / LOCK
+
     def prediction_path(self, name: str) -> Path:
-        return self.root / "mvs" / "initial" / f"{name}.npz"
+        return self._at("mvs", "initial", f"{name}.npz")
 
     # ----------------------------------------------------------------- reading back its own files
     def is_done(self, name: str) -> bool:
@@ -173,6 +193,14 @@ class WorkspaceLayout:
             return float(json.loads(self.format_note_path().read_text())["depth_scale"])
         except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError):
             return None
+
+    def read_manifest(self) -> dict | None:
+        """``manifest.json`` (what produced this workspace, :class:`RunManifest`), or None."""
+        try:
+            m = json.loads(self.manifest_path().read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        return m if isinstance(m, dict) and m.get("tool") == "idnrefine" else None
 
     def read_summary(self) -> dict | None:
         """``summary.json`` as a dict, or None (absent or unreadable)."""
@@ -232,7 +260,7 @@ class OutputWorkspace(WorkspaceLayout):
         if not scene.views:
             raise IdnError("the scene has no views to write", self.root)
         for v in scene.views:
-            dst = self.root / "images" / v.name
+            dst = self.image_path(v.name)
             if dst.is_file() and not self.overwrite:
                 continue
             self._write_image(dst, v)
@@ -389,7 +417,7 @@ class OutputWorkspace(WorkspaceLayout):
         if d.ndim != 2 or n.shape != d.shape + (3,) or c.shape != d.shape:
             raise ValueError(f"maps must be (H,W), (H,W,3), (H,W); got {d.shape}, {n.shape}, {c.shape}")
         if image is None:
-            ipath = self.root / "images" / name
+            ipath = self.image_path(name)
             im = cv2.imread(str(ipath), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if ipath.is_file() else None
             image = None if im is None or im.shape[:2] != d.shape else im[..., ::-1]
         # extras first, the COLMAP maps next, the preview strip last: it marks the view done
@@ -434,6 +462,35 @@ class OutputWorkspace(WorkspaceLayout):
             self.summary_path(), json.dumps(summary, indent=1, default=_json_default, sort_keys=True)
         )
 
+    def write_manifest(self, manifest: dict) -> Path:
+        """Write ``manifest.json`` atomically."""
+        return write_text_atomic(
+            self.manifest_path(), json.dumps(manifest, indent=1, default=_json_default, sort_keys=True)
+        )
+
+    @contextmanager
+    def lock(self) -> Iterator[None]:
+        """Hold the workspace's run lock: a second concurrent run into it is refused.
+
+        ``flock`` on ``.idnrefine.lock``: the kernel drops it when the process dies, so a killed run
+        leaves no stale lock behind.
+        """
+        import fcntl
+
+        path = self.lock_path()
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                raise IdnError(
+                    "another idnrefine run is writing this output workspace; wait for it to finish or use another -o",
+                    self.root,
+                ) from None
+            yield
+        finally:
+            os.close(fd)
+
 
 def read_output_workspace(root: str | Path, images: Sequence[str] | None = None) -> Scene:
     """Read an output workspace back: views with refined ``depth``, ``normal``, ``confidence``.
@@ -470,3 +527,32 @@ def read_output_workspace(root: str | Path, images: Sequence[str] | None = None)
             check_shape(v.confidence, hw, cp, "confidence map")
         v.meta.update({"input": "output", "map_type": "geometric"})
     return scene
+
+
+def file_fingerprint(*paths: str | Path | None) -> str:
+    """SHA-1 over the bytes of the given files (missing or None ones count as absent)."""
+    h = hashlib.sha1()
+    for p in paths:
+        if p is None:
+            h.update(b"\x00none")
+            continue
+        p = Path(p)
+        h.update(p.name.encode())
+        if not p.is_file():
+            h.update(b"\x00missing")
+            continue
+        with open(p, "rb") as f:
+            for chunk in iter(lambda: f.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def is_workspace_like(root: str | Path) -> bool:
+    """True for a folder that is absent, empty or written by idnrefine (it has our manifest)."""
+    root = Path(root)
+    if not root.exists():
+        return True
+    if not root.is_dir():
+        return False
+    entries = [p for p in root.iterdir() if p.name != LOCK]
+    return not entries or (root / MANIFEST).is_file()
