@@ -338,8 +338,8 @@ def _identity(src: RunInput, o: RunOptions, m: MvsOptions | None, consistency: C
     from idnrefine.io.workspace import file_fingerprint
 
     shaping: dict[str, Any] = {
+        # not --input: which maps a view was refined from is in its own fingerprint (view_fingerprint)
         "command": src.command,
-        "input_mode": src.input,
         "max_image_size": o.max_image_size,
         "num_source_views": o.num_source_views,
         "solver": as_dict(o.solver),

@@ -55,8 +55,12 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     _run(["fuse", str(out), "-o", str(tmp_path / "mesh.ply"), "--device", "cpu"])
     assert (tmp_path / "mesh.ply").stat().st_size > 1000
     # resume: nothing is redone
-    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "2", "--device", "cpu"])
+    r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "2", "--device", "cpu",
+              "--iterations", "3"])
     assert "(0 refined, 4 already done)" in r.output
+    # other options into the same output: refused, naming what differs
+    r = CliRunner().invoke(main, ["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "3"])
+    assert r.exit_code == 2 and "matching_views" in r.stderr and "--overwrite" in r.stderr
 
 
 @pytest.mark.slow
