@@ -166,6 +166,8 @@ class ConsistencyOptions:
         judge_normals: also check normal directions against the sources' normals; False judges
             by depth only and gives the normals the depth confidence.
         min_angle_deg: smallest triangulation angle for a source view to be selected.
+        adaptive_tau: widen ``tau`` per view to the views' own disagreement (a multiple of their
+            median relative disagreement, at most 10 %; ``confidence.geometric.estimate_tau``).
     """
 
     tau: float = 0.02
@@ -175,6 +177,7 @@ class ConsistencyOptions:
     min_confidence: float = 0.0
     judge_normals: bool = True
     min_angle_deg: float = 1.0
+    adaptive_tau: bool = False
 
     def check(self) -> ConsistencyOptions:
         _at_least("tau", self.tau, 1e-9, integer=False)

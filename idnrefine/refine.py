@@ -44,12 +44,20 @@ def fill_nearest(depth: np.ndarray, normal: np.ndarray, conf: np.ndarray) -> tup
 
 def _confidence(
     view: View, sources: Sequence[View], opt: ConsistencyOptions, dev: torch.device, geometric: bool | None
-) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
-    """Hybrid depth / normal confidence and the depth it applies to (cut pixels dropped)."""
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, float | None]:
+    """Hybrid depth / normal confidence, the depth it applies to (cut pixels dropped), the tolerance."""
     judged = view if opt.judge_normals else dataclasses.replace(view, normal=None)
     srcs = sources if opt.judge_normals else [dataclasses.replace(s, normal=None) for s in sources]
     conf = view_confidence(
-        judged, srcs, device=dev, tau=opt.tau, rule=opt.rule, k=opt.k, unobserved=opt.unobserved, geometric=geometric
+        judged,
+        srcs,
+        device=dev,
+        tau=opt.tau,
+        rule=opt.rule,
+        k=opt.k,
+        unobserved=opt.unobserved,
+        geometric=geometric,
+        adaptive_tau=opt.adaptive_tau,
     )
     d = map_tensor(view.depth, dev)
     d = torch.where(geometry.valid_depth(d), d, torch.zeros_like(d))
@@ -60,7 +68,7 @@ def _confidence(
         d = torch.where(c_d > 0, d, torch.zeros_like(d))
     if not opt.judge_normals:
         c_n = None if view.normal is None else c_d.clone()
-    return c_d, c_n, d
+    return c_d, c_n, d, conf.tau
 
 
 def refine_view(
@@ -101,7 +109,7 @@ def refine_view(
     t0 = time.perf_counter()
     if view.depth is None:
         raise IdnError(f"view {view.name} has no input depth")
-    c_d, c_n, d = _confidence(view, sources, opt, dev, geometric)
+    c_d, c_n, d, tau = _confidence(view, sources, opt, dev, geometric)
     n = None if view.normal is None else map_tensor(view.normal, dev)
     img = map_tensor(view.image, dev)
     K = matrix_tensor(view.K, dev)

@@ -156,6 +156,47 @@ def source_evidence(
     return SourceEvidence(depth=agree, normal=n_agree, observed=observed)
 
 
+#: :func:`estimate_tau`: agreement tolerance as a multiple of the views' typical disagreement, and
+#: the largest disagreement counted as "the same surface" when measuring it
+TAU_NOISE_FACTOR = 3.0
+TAU_MAX = 0.10
+
+
+def estimate_tau(
+    depth: Tensor,
+    K: Tensor,
+    cam_from_world: Tensor,
+    src_depths: Sequence[Tensor],
+    src_Ks: Sequence[Tensor],
+    src_cam_from_worlds: Sequence[Tensor],
+    *,
+    floor: float = DEFAULT_TAU,
+) -> float:
+    """A tolerance fitted to how well these views agree where they see the same surface.
+
+    Poses a pixel or two off epipolar (device or SLAM poses) bias each view's depth by a few per
+    cent: a fixed 2 % then rejects correct depth. This measures the median relative disagreement
+    ``|z - d_src| / z`` over target pixels that land on a source's depth within :data:`TAU_MAX`
+    (outliers and other surfaces excluded), and returns ``TAU_NOISE_FACTOR`` times it, between
+    ``floor`` and :data:`TAU_MAX`.
+    """
+    valid = geometry.valid_depth(depth)
+    d = torch.where(valid, depth, torch.zeros_like(depth))
+    rels = []
+    for sd, sK, sT in zip(src_depths, src_Ks, src_cam_from_worlds):
+        src_valid = geometry.valid_depth(sd)
+        sdc = torch.where(src_valid, sd, torch.zeros_like(sd))
+        uv, z = geometry.reproject_depth(d, K, geometry.relative_pose(cam_from_world, sT), sK)
+        d_src, inside = geometry.sample(sdc, uv, mode="nearest")
+        ok = valid & inside & geometry.valid_depth(d_src) & (z > 0)
+        rel = ((z - d_src) / torch.where(ok, z, torch.ones_like(z))).abs()
+        rels.append(rel[ok & (rel < TAU_MAX)])
+    both = torch.cat(rels) if rels else depth.new_zeros(0)
+    if both.numel() < 100:
+        return float(floor)
+    return float(min(max(floor, TAU_NOISE_FACTOR * float(both.median())), TAU_MAX))
+
+
 def combine_evidence(
     evidence: Tensor, observed: Tensor, *, rule: str = "kth", k: int = 2, unobserved: float | Tensor = 1.0
 ) -> tuple[Tensor, Tensor]:
@@ -205,11 +246,13 @@ class GeometricConfidence:
             0 where the target has no depth).
         normal: ``(B, 1, H, W)`` normal confidence, or None without normals.
         observed: ``(B, 1, H, W)`` number of source views with evidence (int64).
+        tau: the relative tolerance used.
     """
 
     depth: Tensor
     normal: Tensor | None
     observed: Tensor
+    tau: float = DEFAULT_TAU
 
 
 def geometric_confidence(
@@ -228,6 +271,7 @@ def geometric_confidence(
     src_normals: Sequence[Tensor | None] | None = None,
     max_normal_angle_deg: float = 30.0,
     free_space: bool = True,
+    adaptive_tau: bool = False,
 ) -> GeometricConfidence:
     """Geometric consistency of a target depth map with several source views.
 
@@ -238,10 +282,13 @@ def geometric_confidence(
         tau, free_space, max_normal_angle_deg: see :func:`source_evidence`.
         rule, k, unobserved: see :func:`combine_evidence`.
         normal, src_normals: optional normals for the normal confidence.
+        adaptive_tau: widen ``tau`` to the views' own disagreement (:func:`estimate_tau`).
     Returns:
-        :class:`GeometricConfidence`.
+        :class:`GeometricConfidence` (``tau`` the tolerance used).
     """
     src_normals = list(src_normals) if src_normals is not None else [None] * len(src_depths)
+    if adaptive_tau and src_depths:
+        tau = estimate_tau(depth, K, cam_from_world, src_depths, src_Ks, src_cam_from_worlds, floor=tau)
     ev_d, ev_n, obs = [], [], []
     for sd, sK, sT, sn in zip(src_depths, src_Ks, src_cam_from_worlds, src_normals):
         e = source_evidence(
@@ -266,7 +313,7 @@ def geometric_confidence(
         neutral = torch.as_tensor(unobserved, dtype=depth.dtype, device=depth.device).expand_as(depth)
         conf = torch.where(valid, neutral, torch.zeros_like(depth))
         n = torch.zeros_like(depth, dtype=torch.int64)
-        return GeometricConfidence(conf, conf.clone() if normal is not None else None, n)
+        return GeometricConfidence(conf, conf.clone() if normal is not None else None, n, tau)
     E, O = torch.cat(ev_d, 1), torch.cat(obs, 1)
     conf_d, n_obs = combine_evidence(E, O, rule=rule, k=k, unobserved=unobserved)
     conf_d = torch.where(valid, conf_d, torch.zeros_like(conf_d))
@@ -274,4 +321,4 @@ def geometric_confidence(
     if normal is not None:
         conf_n, _ = combine_evidence(torch.cat(ev_n, 1), O, rule=rule, k=k, unobserved=unobserved)
         conf_n = torch.where(valid, conf_n, torch.zeros_like(conf_n))
-    return GeometricConfidence(conf_d, conf_n, n_obs)
+    return GeometricConfidence(conf_d, conf_n, n_obs, tau)

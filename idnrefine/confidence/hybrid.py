@@ -39,6 +39,7 @@ class HybridConfidence:
         input: the input confidence alone.
         geometric: the geometric factor alone (1 where unobserved, or everywhere for sparse input).
         observed: number of source views with evidence per pixel (int64).
+        tau: the relative tolerance of the geometric check (None where it was not run).
     """
 
     depth: Tensor
@@ -46,6 +47,7 @@ class HybridConfidence:
     input: Tensor
     geometric: Tensor
     observed: Tensor
+    tau: float | None = None
 
 
 def input_confidence(depth: Tensor, confidence: Tensor | None = None) -> Tensor:
@@ -73,6 +75,7 @@ def view_confidence(
     max_normal_angle_deg: float = 30.0,
     free_space: bool = True,
     geometric: bool | None = None,
+    adaptive_tau: bool = False,
 ) -> HybridConfidence:
     """Hybrid confidence of one view's depth (and normals) against its source views.
 
@@ -83,6 +86,8 @@ def view_confidence(
         tau, rule, k, unobserved, max_normal_angle_deg, free_space: see
             :mod:`idnrefine.confidence.geometric`.
         geometric: use the geometric term; default: yes unless ``view.meta["input"] == "sparse"``.
+        adaptive_tau: widen ``tau`` to the views' own disagreement
+            (:func:`idnrefine.confidence.geometric.estimate_tau`).
     Returns:
         :class:`HybridConfidence` with ``B = 1``.
     """
@@ -114,7 +119,8 @@ def view_confidence(
         src_normals=[None if s.normal is None else map_tensor(s.normal, device) for s in srcs],
         max_normal_angle_deg=max_normal_angle_deg,
         free_space=free_space,
+        adaptive_tau=adaptive_tau,
     )
     c_d = c_in * g.depth
     c_n = None if n is None or g.normal is None else c_in * g.normal
-    return HybridConfidence(c_d, c_n, c_in, g.depth, g.observed)
+    return HybridConfidence(c_d, c_n, c_in, g.depth, g.observed, g.tau)
