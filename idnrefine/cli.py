@@ -22,6 +22,7 @@ from idnrefine.options import (
     LAYOUTS,
     MAP_FORMATS,
     PREDICTORS,
+    REFINE_LAYOUTS,
     FusionOptions,
     MvsOptions,
     RunOptions,
@@ -294,6 +295,47 @@ def colmap_cmd(workspace: str, out: str, input_: str, **run: Any) -> None:
     finally:
         bar.close()
     _run_summary(s, out)
+
+
+@main.command("refine")
+@click.argument("input_path", metavar="INPUT", type=click.Path(path_type=str))
+@click.option(
+    "--layout",
+    type=click.Choice(list(REFINE_LAYOUTS)),
+    default="auto",
+    show_default=True,
+    help="COLMAP workspace, MVSNet-family output (cams/, depth_est/, confidence/, pair.txt) or "
+    "OpenMVS .dmap files (auto-detected).",
+)
+@click.option(
+    "--input",
+    "input_",
+    type=click.Choice(list(COLMAP_INPUTS)),
+    default="auto",
+    show_default=True,
+    help="For a COLMAP workspace: its dense maps, its SfM points, or dense where a view has a map.",
+)
+@click.option(
+    "--input-layout",
+    is_flag=True,
+    default=_RUN.input_layout,
+    help="Also write the refined maps in the input's own layout (OUT/mvsnet/ or OUT/openmvs/).",
+)
+@run_options
+def refine_cmd(input_path: str, out: str, layout: str, input_: str, input_layout: bool, **run: Any) -> None:
+    """Refine the depth maps of a COLMAP workspace, a deep-MVS network's output or OpenMVS."""
+    _passive_omp()
+    from idnrefine.pipeline import run_refine
+
+    options = dataclasses.replace(_run_options(**run), input_layout=input_layout)
+    bar, progress = _progress_bar()
+    try:
+        s = run_refine(input_path, out, options, layout=layout, colmap_input=input_, progress=progress)
+    finally:
+        bar.close()
+    _run_summary(s, out)
+    if s.get("input_layout"):
+        click.echo(f"input layout: {s['input_layout']}")
 
 
 @main.command("fuse")

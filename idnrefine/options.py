@@ -36,6 +36,8 @@ SOLVER_BACKENDS = ("auto", "torch", "numba", "triton")
 CONSISTENCY_RULES = ("kth", "mean", "any")
 COLMAP_INPUTS = ("auto", "dense", "sparse")
 LAYOUTS = ("auto", "colmap", "idn", "deepvideomvs", "scannet", "tum")
+#: what ``idnrefine refine`` reads: COLMAP workspaces, MVSNet-family outputs, OpenMVS depth maps
+REFINE_LAYOUTS = ("auto", "colmap", "mvsnet", "openmvs")
 PREDICTORS = ("auto", "planesweep", "network")
 
 
@@ -208,6 +210,11 @@ COLMAP_CONSISTENCY = ConsistencyOptions()
 #: * ``judge_normals=False``: the neighbours' normals are fitted and noisy.
 MVS_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, unobserved=0.0, min_confidence=0.4, judge_normals=False)
 
+#: network (MVSNet-family) and OpenMVS depth: the input confidence is the network's probability
+#: (or OpenMVS's normalised confidence) times this geometric check. Not yet tuned on real network
+#: output: COLMAP's preset, which the same multi-view reasoning applies to.
+NETWORK_CONSISTENCY = COLMAP_CONSISTENCY
+
 
 # ------------------------------------------------------------------------------------ the runner
 
@@ -229,6 +236,8 @@ class RunOptions:
         workers: views computed in parallel by this many local processes.
         scheduler: a Dask distributed scheduler address (``tcp://HOST:PORT``) to run the views on.
         max_memory: solver bytes per worker on CPU; larger views are solved in tiles (None: whole).
+        input_layout: ``refine`` only: also write the refined maps in the input's own layout
+            (``OUT/mvsnet/`` for MVSNet-family input, ``OUT/openmvs/*.dmap`` for OpenMVS input).
         solver: the solver's options (:data:`RUN_SOLVER`).
         consistency: the hybrid confidence's options; None: the input's preset
             (:data:`COLMAP_CONSISTENCY`, or :data:`MVS_CONSISTENCY` for predictions).
@@ -244,6 +253,7 @@ class RunOptions:
     workers: int = 1
     scheduler: str | None = None
     max_memory: int | None = None
+    input_layout: bool = False
     solver: SolverOptions = field(default_factory=lambda: RUN_SOLVER)
     consistency: ConsistencyOptions | None = None
 

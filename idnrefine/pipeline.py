@@ -35,7 +35,15 @@ import numpy as np
 
 from idnrefine import __version__
 from idnrefine.errors import IdnError
-from idnrefine.options import COLMAP_CONSISTENCY, MVS_CONSISTENCY, ConsistencyOptions, MvsOptions, RunOptions, as_dict
+from idnrefine.options import (
+    COLMAP_CONSISTENCY,
+    MVS_CONSISTENCY,
+    NETWORK_CONSISTENCY,
+    ConsistencyOptions,
+    MvsOptions,
+    RunOptions,
+    as_dict,
+)
 from idnrefine.records import RefineResult, Scene, View
 from idnrefine.resample import downscale_view, upscale_result
 
@@ -58,11 +66,13 @@ class RunInput:
     """Where a run's views come from; small and picklable, so that workers read their own views.
 
     Attributes:
-        command: ``colmap`` (a COLMAP workspace with its maps or points) or ``mvs`` (posed images
-            or a COLMAP model, depth from the predictor stage).
+        command: ``colmap`` (a COLMAP workspace with its maps or points), ``mvs`` (posed images
+            or a COLMAP model, depth from the predictor stage) or ``refine`` (any input with depth:
+            a COLMAP workspace, MVSNet-family outputs or OpenMVS depth maps, by ``layout``).
         path: the input folder.
-        input: ``colmap`` only: ``dense``, ``sparse`` or ``auto`` (resolved before jobs are made).
-        layout: ``mvs`` only: the posed layout (``MvsOptions.layout``).
+        input: ``colmap`` (and ``refine`` of a COLMAP workspace): ``dense``, ``sparse`` or ``auto``.
+        layout: ``mvs``: the posed layout (``MvsOptions.layout``); ``refine``: ``auto``, ``colmap``,
+            ``mvsnet`` or ``openmvs`` (``detect_layout``).
         frames: ``mvs`` only: read only these frames (``MvsOptions.frames``).
     """
 
@@ -73,8 +83,46 @@ class RunInput:
     frames: tuple[str, ...] | None = None
 
 
+def detect_layout(path: str | Path) -> str:
+    """What ``idnrefine refine`` was given: ``colmap``, ``mvsnet`` or ``openmvs``; IdnError otherwise."""
+    from idnrefine.io.colmap import find_model
+    from idnrefine.io.mvsnet import detect_mvsnet
+    from idnrefine.io.openmvs import detect_openmvs
+
+    p = Path(path)
+    if not p.exists():
+        raise IdnError("input not found", p)
+    if p.is_file() and p.suffix.lower() == ".dmap":
+        return "openmvs"
+    if detect_mvsnet(p):
+        return "mvsnet"
+    if detect_openmvs(p):
+        return "openmvs"
+    try:
+        find_model(p)
+        return "colmap"
+    except IdnError:
+        pass
+    raise IdnError(
+        "not a COLMAP workspace, MVSNet-family output (cams/ + depth_est/) or folder of OpenMVS "
+        ".dmap files; --layout forces one",
+        p,
+    )
+
+
 def read_input(src: RunInput, names: Sequence[str] | None = None) -> Scene:
     """The input's views (for ``colmap``, only ``names`` when given)."""
+    if src.command == "refine":
+        layout = src.layout if src.layout != "auto" else detect_layout(src.path)
+        if layout == "mvsnet":
+            from idnrefine.io.mvsnet import read_mvsnet
+
+            return read_mvsnet(src.path)
+        if layout == "openmvs":
+            from idnrefine.io.openmvs import read_openmvs
+
+            return read_openmvs(src.path)
+        src = dataclasses.replace(src, command="colmap")
     if src.command == "colmap":
         from idnrefine.io.colmap import read_colmap
 
@@ -82,6 +130,17 @@ def read_input(src: RunInput, names: Sequence[str] | None = None) -> Scene:
     from idnrefine.mvs.stage import read_mvs_input
 
     return read_mvs_input(src.path, src.frames, src.layout)
+
+
+def input_pairs(scene: Scene) -> dict[str, list[str]] | None:
+    """Source views the input itself names (best first), or None: MVSNet's ``pair.txt``
+    (``Scene.meta["pairs"]``) or OpenMVS's neighbour view ids."""
+    if scene.meta.get("pairs"):
+        return dict(scene.meta["pairs"])
+    ids = {v.meta.get("view_id"): v.name for v in scene.views}
+    if not any(v.meta.get("neighbours") for v in scene.views):
+        return None
+    return {v.name: [ids[i] for i in v.meta.get("neighbours") or [] if i in ids] for v in scene.views}
 
 
 def select_targets(scene: Scene, images: Sequence[str | int] | None, every: int) -> list[View]:
@@ -302,7 +361,7 @@ def input_fingerprint(src: RunInput) -> str:
     from idnrefine.io.workspace import file_fingerprint
 
     root = Path(src.path)
-    if src.command == "colmap" or src.layout == "colmap":
+    if src.command in ("colmap", "refine") or src.layout == "colmap":
         from idnrefine.io.colmap import find_model
 
         try:
@@ -311,7 +370,7 @@ def input_fingerprint(src: RunInput) -> str:
             model = None
         if model is not None:
             return file_fingerprint(*sorted(p for p in model.iterdir() if p.is_file()))
-    skip = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr", ".npy", ".pfm", ".bin"}
+    skip = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr", ".npy", ".pfm", ".bin", ".dmap"}
     files = [
         p for p in sorted(root.glob("*")) + sorted(root.glob("*/*")) if p.is_file() and p.suffix.lower() not in skip
     ]
@@ -323,8 +382,11 @@ def view_fingerprint(view: View, src: RunInput) -> str:
     from idnrefine.io.workspace import file_fingerprint
 
     paths: list[Path | None] = [view.image_path]
+    for key in ("depth_file", "confidence_file", "dmap"):  # network / OpenMVS maps
+        if view.meta.get(key):
+            paths.append(Path(src.path) / view.meta[key] if key == "dmap" else Path(view.meta[key]))
     map_type = view.meta.get("map_type")
-    if src.command == "colmap" and map_type:
+    if src.command in ("colmap", "refine") and map_type:
         stereo = Path(src.path) / "stereo"
         paths += [
             stereo / "depth_maps" / f"{view.name}.{map_type}.bin",
@@ -465,7 +527,10 @@ def run_views(
 
         assert m is not None
         predictor_obj = load_predictor(m, device=dev)  # a bad checkpoint fails before anything is written
-    consistency = o.consistency or (MVS_CONSISTENCY if is_mvs else COLMAP_CONSISTENCY)
+    network = scene.meta.get("layout") in ("mvsnet", "openmvs")
+    consistency = o.consistency or (
+        MVS_CONSISTENCY if is_mvs else NETWORK_CONSISTENCY if network else COLMAP_CONSISTENCY
+    )
 
     # a view without any usable depth cannot be refined: named, skipped; a run refining nothing fails
     unusable: dict[str, str] = {}
@@ -505,6 +570,8 @@ def run_views(
             predictor_obj,
             progress,
         )
+        if o.input_layout:
+            summary["input_layout"] = write_input_layout(scene, ow.root, targets)
     summary["unusable"] = unusable
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     ow.write_summary(summary)
@@ -569,6 +636,10 @@ def _run_locked(
         sources = select_source_views(
             scene, num=o.num_source_views, min_angle_deg=consistency.min_angle_deg, names=todo
         )
+        # the input's own pairing where it has one (MVSNet's pair.txt, OpenMVS's neighbour views)
+        for n, given in (input_pairs(scene) or {}).items():
+            if n in sources and given:
+                sources[n] = list(given)[: o.num_source_views]
     say("select", 1, 1)
 
     predictor_name = None
@@ -683,6 +754,72 @@ def _run_locked(
         "seconds_predict_per_view": float(np.mean(seconds_predict)) if seconds_predict else None,
         "per_view": per_view,
     }
+
+
+def write_input_layout(scene: Scene, out: Path, targets: Sequence[str]) -> str | None:
+    """The refined maps of ``targets`` also in the input's own layout, for the user's own fusion.
+
+    MVSNet-family input -> ``OUT/mvsnet/`` (``images/``, ``cams/``, ``pair.txt``, ``depth_est/``,
+    ``confidence/``: CasMVSNet's / PatchmatchNet's fusion read it unchanged); OpenMVS input ->
+    ``OUT/openmvs/depthNNNN.dmap`` (in the format each input file had). Returns the folder, or None
+    for a layout without a writer of its own (COLMAP: the workspace itself is that layout).
+    """
+    from idnrefine.io.workspace import read_output_workspace
+
+    layout = scene.meta.get("layout")
+    if layout not in ("mvsnet", "openmvs") or not targets:
+        return None
+    refined = {v.name: v for v in read_output_workspace(out, images=list(targets)).views}
+    views = [scene.view(n) for n in targets]
+    if layout == "mvsnet":
+        from idnrefine.io.mvsnet import write_mvsnet
+
+        root = out / "mvsnet"
+        write_mvsnet(
+            views,
+            root,
+            depth={n: d for n in targets if (d := refined[n].depth) is not None},
+            confidence={n: c for n in targets if (c := refined[n].confidence) is not None},
+            pairs=scene.meta.get("pairs"),
+        )
+        return str(root)
+    from idnrefine.io.openmvs import write_dmap
+
+    root = out / "openmvs"
+    for v in views:
+        r = refined[v.name]
+        write_dmap(root / v.meta["dmap"], v, r.depth, r.normal, r.confidence)
+    return str(root)
+
+
+def run_refine(
+    input: str | Path,
+    out: str | Path,
+    options: RunOptions | None = None,
+    *,
+    layout: str = "auto",
+    colmap_input: str = "auto",
+    progress: Progress | None = None,
+) -> dict:
+    """``idnrefine refine``: refine whatever depth the input holds (its layout detected).
+
+    Args:
+        input: a COLMAP workspace, an MVSNet-family output folder (``cams/``, ``depth_est/``,
+            ``confidence/``, ``pair.txt``) or a folder of OpenMVS ``.dmap`` files.
+        out: output workspace (a COLMAP dense workspace; ``RunOptions.input_layout`` adds the
+            input's own layout).
+        options: :class:`~idnrefine.options.RunOptions`.
+        layout: ``auto`` (detect), ``colmap``, ``mvsnet`` or ``openmvs``.
+        colmap_input: for a COLMAP workspace: ``auto``, ``dense`` or ``sparse`` (``--input``).
+        progress: ``progress(stage, done, total)``.
+    Returns:
+        the summary (:func:`run_views`).
+    """
+    from idnrefine.options import REFINE_LAYOUTS
+
+    if layout not in REFINE_LAYOUTS:
+        raise IdnError(f"--layout must be one of {', '.join(REFINE_LAYOUTS)}, got {layout!r}")
+    return run_views(RunInput("refine", str(input), input=colmap_input, layout=layout), out, options, progress=progress)
 
 
 def run_colmap(
