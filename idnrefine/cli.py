@@ -7,7 +7,10 @@ passes it a progress callback; nothing below this module prints.
 from __future__ import annotations
 
 import dataclasses
+import errno
+import signal
 import sys
+import threading
 import traceback
 from collections.abc import Callable
 from typing import Any
@@ -28,21 +31,124 @@ from idnrefine.options import (
     RunOptions,
 )
 
+#: exit codes: 2 for errors worded for the user, 128 + the signal for an interrupted run (the shell's
+#: convention for a process ended by that signal: 130 for Ctrl-C / SIGINT, 143 for SIGTERM)
+EXIT_ERROR = 2
+
+
+class _Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread: unwinds like Ctrl-C (writes finish, temporaries go)."""
+
+    signum = signal.SIGTERM
+
+
+def _on_sigterm(signum: int, frame: object) -> None:
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second SIGTERM ends the process at once
+    raise _Terminated()
+
+
+def _catch_sigterm(ctx: click.Context) -> None:
+    """Make SIGTERM (kill, timeout, a batch system) exit like Ctrl-C, restored when the command ends.
+
+    pycolmap installs glog's failure handler for SIGTERM when it is imported (a 35-line C stack
+    dump, then death), and it would replace a handler set before it: so it is imported first, and
+    ours replaces glog's. Only in the main thread (signals are delivered there) and only where
+    SIGTERM still has its default or glog's handler, so an embedding program keeps its own.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return
+    try:
+        import pycolmap  # noqa: F401
+    except ImportError:  # pragma: no cover - a dependency; fine without it
+        pass
+    previous = signal.getsignal(signal.SIGTERM)
+    if previous not in (signal.SIG_DFL, None):  # None: set outside Python (glog)
+        return
+    signal.signal(signal.SIGTERM, _on_sigterm)
+
+    def restore() -> None:
+        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+
+    ctx.call_on_close(restore)
+
+
+def os_error_of(exc: BaseException) -> OSError | None:
+    """The OS error behind ``exc``: itself, or the first OSError among its explicit causes
+    (``raise X from oserror``, e.g. a library wrapping one); None when there is none.
+
+    Only ``__cause__`` is followed: an exception raised while merely handling an OS error is a bug.
+    """
+    seen: set[int] = set()
+    e: BaseException | None = exc
+    while e is not None and id(e) not in seen:
+        if isinstance(e, OSError):
+            return e
+        seen.add(id(e))
+        e = e.__cause__
+    return None
+
+
+def describe_os_error(exc: OSError) -> str:
+    """``PATH: STRERROR`` on one line; for "Not a directory", which part of the path is a file."""
+    text = exc.strerror or str(exc) or type(exc).__name__
+    if exc.filename is None:
+        return text
+    where = str(exc.filename) + (f" -> {exc.filename2}" if exc.filename2 is not None else "")
+    if exc.errno == errno.ENOTDIR:
+        from pathlib import Path
+
+        for parent in Path(str(exc.filename)).parents:
+            if parent.exists():
+                if not parent.is_dir():
+                    text += f" ({parent} is a file)"
+                break
+    return f"{where}: {text}"
+
 
 class _Group(click.Group):
-    """Turns :class:`IdnError` (and bad input in general) into one line and exit code 2."""
+    """Turns :class:`IdnError` and OS errors into one line and exit code 2, interrupts into one line.
+
+    An IdnError is worded for the user and printed as it is. An OS error (a read-only or full
+    disk, a path through a file) is printed as ``PATH: STRERROR``, also where an exception wraps
+    it as its cause: the IdnError a worker's failure is re-raised as here (``idnrefine.parallel``;
+    the file named is the view's), a library's error. Anything else is a bug: its traceback shows.
+    ``--debug`` shows every traceback.
+    """
 
     def invoke(self, ctx: click.Context):
         try:
             return super().invoke(ctx)
         except IdnError as exc:
-            if ctx.obj and ctx.obj.get("debug"):
-                traceback.print_exc()
-            click.echo(f"error: {exc}", err=True)
-            ctx.exit(2)
-        except KeyboardInterrupt:
-            click.echo("interrupted: finished outputs are kept; rerun to resume", err=True)
-            ctx.exit(130)
+            self._traceback(ctx)
+            os_exc = os_error_of(exc.__cause__) if exc.__cause__ is not None else None
+            click.echo(f"error: {describe_os_error(os_exc) if os_exc is not None else exc}", err=True)
+            ctx.exit(EXIT_ERROR)
+        except KeyboardInterrupt as exc:
+            out = (ctx.obj or {}).get("output")
+            where = f" in {out}" if out else ""
+            click.echo(f"interrupted: finished outputs are kept{where}; rerun to resume", err=True)
+            ctx.exit(128 + int(getattr(exc, "signum", signal.SIGINT)))
+        except (click.exceptions.Exit, click.ClickException, click.exceptions.Abort):
+            raise
+        except Exception as exc:
+            os_exc = os_error_of(exc)
+            if os_exc is None:
+                raise
+            self._traceback(ctx)
+            click.echo(f"error: {describe_os_error(os_exc)}", err=True)
+            ctx.exit(EXIT_ERROR)
+
+    @staticmethod
+    def _traceback(ctx: click.Context) -> None:
+        if ctx.obj and ctx.obj.get("debug"):
+            traceback.print_exc()
+
+
+def _note_output(out: str) -> None:
+    """Remember the command's output folder, for the line an interrupt prints."""
+    ctx = click.get_current_context()
+    if isinstance(ctx.obj, dict):
+        ctx.obj["output"] = out
 
 
 @click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
@@ -53,6 +159,7 @@ def main(ctx: click.Context, debug: bool) -> None:
     """Complete, planar-consistent depth and normal maps from noisy multi-view stereo."""
     ctx.ensure_object(dict)
     ctx.obj["debug"] = debug
+    _catch_sigterm(ctx)
 
 
 # ---------------------------------------------------------------- colmap / fuse / eval / demo (pipeline owner)
@@ -69,13 +176,36 @@ def _passive_omp() -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
-def _progress_bar(unit: str = "view"):
-    """A tqdm bar on stderr driven by ``progress(stage, done, total)``; hidden when not a TTY."""
+#: printed before the solver first runs when numba's kernels are not in its on-disk cache: the
+#: compilation is ~30 s of silence otherwise (no progress bar when stderr is not a terminal)
+COMPILE_NOTICE = "compiling the solver's kernels (first run after install, about 30 s)..."
+#: the progress stages after which the solver's kernels run (the pipeline's ``progress`` stages)
+_SOLVER_STAGES = ("predict", "refine", "view")
+
+
+def _needs_compiling(device: str) -> bool:
+    """True when this run's solver will compile numba's kernels (CPU runs without a warm cache)."""
+    from idnrefine.solver import fast
+    from idnrefine.tensors import resolve_device
+
+    return resolve_device(device).type == "cpu" and not fast.kernels_cached()
+
+
+def _progress_bar(unit: str = "view", *, device: str | None = None):
+    """A tqdm bar on stderr driven by ``progress(stage, done, total)``; hidden when not a TTY.
+
+    With ``device``, the first solver stage with work left says :data:`COMPILE_NOTICE` first
+    where the kernels are not cached (errors found before that still come as one line alone).
+    """
     from tqdm import tqdm
 
     bar = tqdm(total=0, unit=unit, file=sys.stderr, disable=not sys.stderr.isatty(), leave=False)
+    notice = [device] if device is not None else []
 
     def progress(stage: str, done: int, total: int) -> None:
+        if notice and stage in _SOLVER_STAGES and done < total:
+            if _needs_compiling(notice.pop()):
+                tqdm.write(COMPILE_NOTICE, file=sys.stderr)
         if bar.total != total:
             bar.reset(total=total)
         bar.set_description(stage)
@@ -285,11 +415,12 @@ def _run_summary(s: dict, out: str) -> None:
 @run_options
 def colmap_cmd(workspace: str, out: str, input_: str, **run: Any) -> None:
     """Refine the depth and normal maps of a COLMAP workspace."""
+    _note_output(out)
     _passive_omp()
     from idnrefine.pipeline import run_colmap
 
     options = _run_options(**run)
-    bar, progress = _progress_bar()
+    bar, progress = _progress_bar(device=options.device)
     try:
         s = run_colmap(workspace, out, options, input=input_, progress=progress)
     finally:
@@ -394,7 +525,14 @@ def fuse_cmd(
 @main.command("eval")
 @click.argument("pred", type=click.Path(path_type=str))
 @click.argument("gt", type=click.Path(path_type=str))
-@click.option("--json", "json_path", type=click.Path(path_type=str), default=None, help="Default: PRED/eval.json.")
+@click.option(
+    "--json",
+    "json_path",
+    type=click.Path(path_type=str),
+    default=None,
+    help="Write the metrics here. Default: PRED/eval.json when PRED is an output workspace of "
+    "idnrefine colmap/mvs, else none (PRED may be someone's input).",
+)
 @click.option("--align", is_flag=True, help="Median scale alignment per view (up-to-scale predictions).")
 def eval_cmd(pred, gt, json_path, align):
     """Depth and normal metrics of an output workspace against ground truth."""
@@ -402,7 +540,13 @@ def eval_cmd(pred, gt, json_path, align):
 
     r = evaluate_workspace(pred, gt, align=align, json_path=json_path)
     click.echo(format_table({"mean": r["mean"], **{k: v for k, v in r["views"].items()}}))
-    click.echo(f"{r['matched']} views matched; json: {r['json']}")
+    if r["json"] is not None:
+        click.echo(f"{r['matched']} views matched; json: {r['json']}")
+    else:
+        click.echo(
+            f"{r['matched']} views matched; no json written ({pred} is not an output workspace of "
+            "idnrefine colmap/mvs; use --json PATH)"
+        )
 
 
 @main.command("demo")
@@ -411,11 +555,12 @@ def eval_cmd(pred, gt, json_path, align):
 @device_option
 def demo_cmd(out, seed, device):
     """Build a small synthetic room with exact ground truth, refine, fuse and evaluate it."""
+    _note_output(out)
     _passive_omp()
     from idnrefine.demo.run import run_demo
     from idnrefine.evaluation.evaluate import format_table
 
-    bar, progress = _progress_bar("step")
+    bar, progress = _progress_bar("step", device=device)
     try:
         s = run_demo(out, seed=seed, device=device, progress=progress)
     finally:
@@ -480,6 +625,7 @@ def mvs_cmd(
     **run: Any,
 ) -> None:
     """Dense depth, normals and confidence from posed images (no COLMAP dense, no CUDA needed)."""
+    _note_output(out)
     _passive_omp()
     from idnrefine.pipeline import run_mvs
 
@@ -492,7 +638,7 @@ def mvs_cmd(
         layout=layout,
         frames=tuple(frames) or None,
     ).check()
-    bar, progress = _progress_bar()
+    bar, progress = _progress_bar(device=options.device)
     try:
         s = run_mvs(input_path, out, options, mvs, progress=progress)
     finally:

@@ -31,8 +31,9 @@ def worker_threads(workers: int, cores: int | None = None) -> int:
     return max(1, cores // max(1, workers))
 
 
-def init_worker(threads: int) -> None:
-    """Process initialiser: bounded threads (torch, OpenMP, numba), passive OpenMP waiting.
+def init_worker(threads: int, parent_pid: int | None = None) -> None:
+    """Process initialiser: bounded threads (torch, OpenMP, numba), passive OpenMP waiting, and
+    death with the run (``parent_pid``: the process that started the pool).
 
     Must run before torch is imported in the process (it is, in a spawned worker).
     """
@@ -41,6 +42,72 @@ def init_worker(threads: int) -> None:
         os.environ.setdefault(var, str(threads))
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     _THREADS = threads
+    if parent_pid is not None:
+        die_with_parent(parent_pid)
+
+
+#: how often a worker checks that its run is still alive (seconds)
+ORPHAN_CHECK_S = 1.0
+
+
+def die_with_parent(run_pid: int) -> None:
+    """End this worker when the run that started it dies, even by ``kill -9`` (no cleanup runs there).
+
+    Two ways, because either alone can miss:
+
+    * Linux ``prctl(PR_SET_PDEATHSIG, SIGKILL)``: the kernel kills us when our parent exits. That
+      parent is the run for ``spawn`` workers, but the fork server for ``forkserver`` ones, and the
+      fork server outlives the run: every worker holds the write end of the pipe the server
+      watches (so that workers may start processes too). The signal then fires only where the fork
+      server itself dies.
+    * a daemon thread that every :data:`ORPHAN_CHECK_S` checks that our parent is still the one we
+      started with (an orphan is re-parented) and that the run itself is alive and no zombie
+      (``psutil``, which also tells a reused pid by its start time). It deletes the temporary
+      files of the writes in progress (:func:`idnrefine.io.atomic.remove_in_flight`) and
+      calls ``os._exit``. This is what ends ``forkserver`` workers; once they are gone the fork server
+      sees its pipe close and exits too. (The thread needs the GIL: a worker inside a numba
+      kernel ends when the kernel returns, within a second at the sizes we run.)
+
+    A worker killed so loses only the view it was computing: every file is written atomically.
+    """
+    import sys
+    import threading
+
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+            import signal
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            PR_SET_PDEATHSIG = 1
+            libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0)
+        except (OSError, AttributeError):  # no prctl in this libc: the thread below still watches
+            pass
+    import psutil
+
+    parent = os.getppid()
+    try:
+        run = psutil.Process(run_pid)
+    except psutil.NoSuchProcess:  # it died before we got here
+        os._exit(1)
+
+    def alive() -> bool:
+        try:
+            return os.getppid() == parent and run.is_running() and run.status() != psutil.STATUS_ZOMBIE
+        except psutil.Error:  # gone, or no longer ours to see: not the run we knew
+            return False
+
+    def watch() -> None:
+        import time
+
+        while alive():
+            time.sleep(ORPHAN_CHECK_S)
+        atomic = sys.modules.get("idnrefine.io.atomic")  # not loaded: nothing was being written
+        if atomic is not None:
+            atomic.remove_in_flight()
+        os._exit(1)
+
+    threading.Thread(target=watch, name="idnrefine-orphan-watch", daemon=True).start()
 
 
 def apply_threads(threads: int) -> None:
@@ -69,7 +136,8 @@ def run_local(
     Returns:
         ``{name: stats}``.
     Raises:
-        IdnError: naming the first view that failed (the others are still finished or cancelled).
+        IdnError: naming the first view that failed, its error as the cause (the views running
+            finish, the others are cancelled).
     """
     import multiprocessing as mp
     from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
@@ -80,22 +148,30 @@ def run_local(
     method = "forkserver" if "forkserver" in mp.get_all_start_methods() else "spawn"
     out: dict[str, dict] = {}
     with ProcessPoolExecutor(
-        max_workers=workers, mp_context=mp.get_context(method), initializer=init_worker, initargs=(threads,)
+        max_workers=workers,
+        mp_context=mp.get_context(method),
+        initializer=init_worker,
+        initargs=(threads, os.getpid()),
     ) as pool:
         futures = {pool.submit(fn, job, threads): job for job in jobs}
         pending = set(futures)
-        while pending:
-            done, pending = wait(pending, return_when=FIRST_EXCEPTION)
-            for f in done:
-                job = futures[f]
-                exc = f.exception()
-                if exc is not None:
-                    for p in pending:
-                        p.cancel()
-                    raise IdnError(f"view {job.name} failed in a worker: {exc}") from exc
-                out[job.name] = f.result()
-                if on_done:
-                    on_done(job.name, out[job.name])
+        try:
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_EXCEPTION)
+                for f in done:
+                    job = futures[f]
+                    exc = f.exception()
+                    if exc is not None:  # the cause is kept: the CLI words an OSError behind it
+                        raise IdnError(f"view {job.name} failed in a worker: {exc}") from exc
+                    out[job.name] = f.result()
+                    if on_done:
+                        on_done(job.name, out[job.name])
+        except BaseException:
+            # an error or an interrupt (Ctrl-C, SIGTERM): views not started are dropped; the ones
+            # running finish their (atomic) writes while the pool shuts down
+            for p in pending:
+                p.cancel()
+            raise
     return out
 
 

@@ -154,7 +154,9 @@ def test_missing_folder_model_image(tmp_path, colmap_ws):
 def test_image_size_differs_from_camera(colmap_ws):
     ws, _ = colmap_ws
     cv2.imwrite(str(ws / "images" / "000.png"), np.zeros((10, 12, 3), np.uint8))
-    with pytest.raises(IdnError, match="000.png.*image is 64x48"):
+    # both sides named: the image file's size and its camera's in the model
+    both = r"000.png: image is 12x10 \(WxH\) but its camera \(id \d+\) in the model is 64x48"
+    with pytest.raises(IdnError, match=both):
         read_colmap(ws)
 
 

@@ -372,8 +372,9 @@ def write_demo(root: str | Path, seed: int = 0, **kwargs) -> tuple[Path, Path, D
     """
     import cv2
 
+    from idnrefine.errors import IdnError
     from idnrefine.io import colmap_dense
-    from idnrefine.io.atomic import write_atomic
+    from idnrefine.io.atomic import write_bytes_atomic
     from idnrefine.io.posed import write_idn_folder
 
     root = Path(root)
@@ -382,10 +383,12 @@ def write_demo(root: str | Path, seed: int = 0, **kwargs) -> tuple[Path, Path, D
     for v in demo.scene.views:
         assert v.depth is not None and v.normal is not None  # the demo's views carry noisy maps
 
-        def write_image(p: Path, rgb: np.ndarray = v.image) -> None:
-            cv2.imwrite(str(p), rgb[..., ::-1])
-
-        write_atomic(ws / "images" / v.name, write_image)
+        # encoded in memory and written by Python: cv2.imwrite returns False on a full disk and
+        # would leave a truncated image to be renamed into place
+        ok, png = cv2.imencode(Path(v.name).suffix or ".png", np.ascontiguousarray(v.image[..., ::-1]))
+        if not ok:
+            raise IdnError("image encoding failed", ws / "images" / v.name)
+        write_bytes_atomic(ws / "images" / v.name, png.tobytes())
         colmap_dense.write_array(ws / "stereo" / "depth_maps" / f"{v.name}.geometric.bin", v.depth)
         colmap_dense.write_array(ws / "stereo" / "normal_maps" / f"{v.name}.geometric.bin", v.normal)
     _write_sparse(demo, ws / "sparse")

@@ -124,6 +124,22 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
     return "\n".join(out)
 
 
+#: the commands whose output workspaces ``eval`` writes its JSON into by default
+OWN_OUTPUT_COMMANDS = ("colmap", "mvs")
+
+
+def default_json_path(pred: str | Path) -> Path | None:
+    """``PRED/eval.json`` when ``pred`` is an output workspace of ``idnrefine colmap`` / ``mvs``
+    (its ``summary.json`` says so), else None: any COLMAP dense workspace reads as a prediction,
+    and someone's input must not be written into."""
+    from idnrefine.io.workspace import WorkspaceLayout
+
+    summary = WorkspaceLayout(pred).read_summary()
+    if summary is not None and summary.get("command") in OWN_OUTPUT_COMMANDS:
+        return Path(pred) / "eval.json"
+    return None
+
+
 def evaluate_workspace(
     pred: str | Path,
     gt: str | Path,
@@ -138,9 +154,10 @@ def evaluate_workspace(
         pred: an output workspace (``read_output_workspace``).
         gt: a posed folder (any ``read_posed`` layout) or another output workspace.
         align: median scale alignment per view.
-        json_path: where to write the result (default ``PRED/eval.json``).
+        json_path: where to write the result; default :func:`default_json_path` (``PRED/eval.json``
+            for our own output workspaces, else nothing is written).
     Returns:
-        the result of :func:`evaluate_scenes` plus the paths.
+        the result of :func:`evaluate_scenes` plus the paths (``json``: None when none was written).
     """
     from idnrefine.io.workspace import read_output_workspace
 
@@ -150,7 +167,8 @@ def evaluate_workspace(
     ps = read_output_workspace(pred, images=images)
     gs = read_ground_truth(gt)
     res = evaluate_scenes(ps, gs, align=align)
-    json_path = Path(json_path) if json_path is not None else pred / "eval.json"
-    res.update(prediction=str(pred), ground_truth=str(gt), align=align, json=str(json_path))
-    write_text_atomic(json_path, json.dumps(res, indent=2, default=float))
+    target = Path(json_path) if json_path is not None else default_json_path(pred)
+    res.update(prediction=str(pred), ground_truth=str(gt), align=align, json=None if target is None else str(target))
+    if target is not None:
+        write_text_atomic(target, json.dumps(res, indent=2, default=float))
     return res

@@ -12,6 +12,11 @@ Scale. COLMAP scenes have arbitrary units, so every length is chosen from the da
   depths) so that memory stays bounded;
 - truncation = ``trunc_voxels`` (5) voxels: a few times the depth noise of refined maps;
 - maximum depth = 1.05 x the 99th percentile of the valid depths (drops far-away fill, e.g. sky).
+
+Memory. Before open3d is called, :func:`estimate_block_bytes` estimates the voxel blocks the
+integration will allocate; a voxel size that would take more than :data:`MEMORY_SHARE` of the
+available memory is refused with the smallest voxel size that fits (open3d itself would grow its
+hash map until the process is killed or crashes: ``--voxel-size 1e-6`` segfaulted after 71 s).
 """
 
 from __future__ import annotations
@@ -27,11 +32,22 @@ from typing import Any
 import numpy as np
 
 from idnrefine.errors import IdnError
+from idnrefine.geometry import camera_to_world, unproject_pixels
 from idnrefine.io.atomic import atomic_path, write_text_atomic
 from idnrefine.options import FusionOptions, with_overrides
 from idnrefine.records import Scene
 
 Progress = Callable[[str, int, int], None]
+
+#: voxels along a block's edge (``VoxelBlockGrid(block_resolution=...)``)
+BLOCK_RESOLUTION = 16
+#: bytes of one voxel block as :func:`fuse_scene` builds it: 16^3 voxels x (tsdf 4 B + weight 4 B +
+#: colour 3 x 4 B) = 80 KiB (open3d's hash map adds a few per cent)
+BLOCK_BYTES = BLOCK_RESOLUTION**3 * (4 + 4 + 3 * 4)
+#: share of the available memory the voxel blocks may take (the mesh extraction needs the rest)
+MEMORY_SHARE = 0.8
+#: pixels sampled per view for the estimate (a grid; the estimate needs areas, not detail)
+ESTIMATE_SAMPLES = 4096
 
 
 @dataclass
@@ -89,9 +105,110 @@ def choose_params(scene: Scene, options: FusionOptions | None = None, **override
         max_depth = 1.05 * float(np.percentile(d, 99))
     n = len(scene.views)
     dev = _device(device)
+    _check_memory(scene, float(voxel_size), float(trunc_voxels), float(max_depth), float(min_confidence), dev)
     # a surface seen by one view only is noise-prone; ask for two where there are two
     weight = 1.5 if n >= 2 else 0.5
     return FusionParams(float(voxel_size), float(trunc_voxels), float(max_depth), float(min_confidence), weight, dev)
+
+
+def surface_area(scene: Scene, max_depth: float, min_confidence: float) -> float:
+    """The area of the surface the views see together (scene units squared), from a pixel grid.
+
+    A pixel at depth ``d`` covers ``d^2 / (fx fy) / cos`` of surface (``cos``: its normal against
+    its ray, where the view has normals; at least 0.2). Summed over the views this counts a surface
+    once per view that sees it, so the sum is scaled by the views' overlap: the share of distinct
+    cells among the cells each view's samples occupy, on a grid a few sample spacings wide (as
+    fine as the samples allow, so that a view's samples fill the cells they touch).
+    """
+    per_view = max(256, min(ESTIMATE_SAMPLES, 2_000_000 // max(1, len(scene.views))))
+    points, areas = [], []
+    for v in scene.views:
+        if v.depth is None:
+            continue
+        h, w = v.depth.shape
+        step = max(1, int(math.sqrt(h * w / per_view)))
+        vv, uu = np.mgrid[0:h:step, 0:w:step]
+        d = np.asarray(v.depth, np.float64)[vv, uu]
+        with np.errstate(invalid="ignore"):
+            ok = np.isfinite(d) & (d > 0) & (d <= max_depth)
+            if v.confidence is not None and min_confidence > 0:
+                ok &= np.asarray(v.confidence)[vv, uu] >= min_confidence
+        if not ok.any():
+            continue
+        K = np.asarray(v.K, np.float64)
+        Pc = unproject_pixels(uu[ok], vv[ok], d[ok], K)
+        a = d[ok] ** 2 / (K[0, 0] * K[1, 1]) * step**2
+        if v.normal is not None:
+            n = np.asarray(v.normal, np.float64)[vv, uu][ok]
+            ray = Pc / np.maximum(np.linalg.norm(Pc, axis=1, keepdims=True), 1e-300)
+            cos = np.abs(np.sum(n * ray, axis=1))
+            a = a / np.clip(np.where(np.isfinite(cos), cos, 1.0), 0.2, 1.0)
+        points.append(camera_to_world(Pc, v.cam_from_world))
+        areas.append(a)
+    if not points:
+        return 0.0
+    total = float(sum(a.sum() for a in areas))
+    cell = 4.0 * float(np.median(np.sqrt(np.concatenate(areas))))  # ~4 sample spacings
+    if not (cell > 0 and math.isfinite(cell)):
+        return total
+    keys = [_cell_keys(P, cell) for P in points]
+    occupied = sum(len(k) for k in keys)
+    distinct = len(np.unique(np.concatenate(keys)))
+    return total * distinct / max(occupied, 1)
+
+
+def _cell_keys(P: np.ndarray, cell: float) -> np.ndarray:
+    """The distinct grid cells of side ``cell`` that the points ``(N, 3)`` fall in, one int64 key each."""
+    c = np.floor(P / cell).astype(np.int64)
+    # a hash of the three cell indices: collisions (2^-64 per pair) cannot matter to an estimate
+    k = c[:, 0] * np.int64(73856093) ^ c[:, 1] * np.int64(19349663) ^ c[:, 2] * np.int64(83492791)
+    return np.unique(k)
+
+
+def estimate_block_bytes(area: float, voxel_size: float, trunc_voxels: float) -> float:
+    """Bytes of the voxel blocks that integrating a surface of ``area`` allocates.
+
+    Integration activates every block within the truncation band of each measured point (open3d's
+    ``compute_unique_block_coordinates``): the surface crosses ``area / (16 voxel)^2`` block faces,
+    and the band, ``2 trunc_voxels`` voxels thick, spans ``2 trunc_voxels / 16 + 1`` blocks along
+    the normal. Each block is :data:`BLOCK_BYTES`.
+    """
+    side = BLOCK_RESOLUTION * voxel_size
+    blocks = area / side**2 * (2.0 * trunc_voxels / BLOCK_RESOLUTION + 1.0)
+    return blocks * BLOCK_BYTES
+
+
+def _available_bytes(device: str) -> float:
+    if device.startswith("CUDA"):
+        try:
+            import torch
+
+            if torch.cuda.is_available():
+                return float(torch.cuda.mem_get_info()[0])
+        except Exception:  # torch without CUDA: judge by the host's memory
+            pass
+    import psutil
+
+    return float(psutil.virtual_memory().available)
+
+
+def _check_memory(
+    scene: Scene, voxel_size: float, trunc_voxels: float, max_depth: float, min_confidence: float, device: str
+) -> None:
+    """Refuse a voxel size whose blocks would not fit (module docstring), naming one that does."""
+    area = surface_area(scene, max_depth, min_confidence)
+    need = estimate_block_bytes(area, voxel_size, trunc_voxels)
+    available = _available_bytes(device)
+    if need <= MEMORY_SHARE * available:
+        return
+    fits = voxel_size * math.sqrt(need / (MEMORY_SHARE * available))  # the blocks scale as 1 / voxel^2
+    unit = 10.0 ** (math.floor(math.log10(fits)) - 1)
+    fits = math.ceil(fits / unit) * unit  # two significant digits, rounded up
+    raise IdnError(
+        f"--voxel-size {voxel_size:g} would need about {need / 1e9:.3g} GB of voxel blocks "
+        f"(available {available / 1e9:.3g} GB); use --voxel-size >= {fits:.2g}",
+        scene.root,
+    )
 
 
 def _device(device: str) -> str:
@@ -146,7 +263,7 @@ def fuse_scene(
         attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
         attr_channels=(o3c.SizeVector([1]), o3c.SizeVector([1]), o3c.SizeVector([3])),
         voxel_size=p.voxel_size,
-        block_resolution=16,
+        block_resolution=BLOCK_RESOLUTION,
         block_count=_initial_blocks(pixels, p.device),
         device=dev,
     )

@@ -315,7 +315,7 @@ def _model_views(ws: Path, images: Sequence[str] | None, *, require_points: bool
             Ks[im.camera_id] = camera_K(cam, model_dir)
         path = image_dir / name
         img = read_image(path)
-        check_shape(img, (cam.height, cam.width), path, "image")
+        check_shape(img, (cam.height, cam.width), path, "image", f"its camera (id {im.camera_id}) in the model")
         obs = np.array([p.point3D_id for p in im.points2D if p.has_point3D()], dtype=np.int64)
         point_ids = np.unique(np.searchsorted(pids, obs)) if obs.size else np.zeros(0, np.int64)
         scene.views.append(

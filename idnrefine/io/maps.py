@@ -79,10 +79,18 @@ def clean(array: np.ndarray, kind: str) -> np.ndarray:
     return a
 
 
-def check_shape(array: np.ndarray, hw: tuple[int, int], path: str | Path, what: str = "map") -> None:
-    """Raise IdnError unless ``array`` is ``hw`` (height, width) in its first two axes."""
+def check_shape(
+    array: np.ndarray, hw: tuple[int, int], path: str | Path, what: str = "map", against: str = "its image"
+) -> None:
+    """Raise IdnError unless ``array`` is ``hw`` (height, width) in its first two axes.
+
+    The message names both sides: ``{what} is WxH (WxH) but {against} is WxH``.
+    """
     if tuple(array.shape[:2]) != tuple(hw):
-        raise IdnError(f"{what} is {array.shape[1]}x{array.shape[0]} (WxH) but the image is {hw[1]}x{hw[0]}", path)
+        raise IdnError(
+            f"{what} is {array.shape[1]}x{array.shape[0]} (WxH) but {against} is {hw[1]}x{hw[0]}",
+            path,
+        )
 
 
 # ---------------------------------------------------------------------------------------- PFM

@@ -88,16 +88,64 @@ def detect_layout(folder: str | Path) -> str:
     raise IdnError(f"unknown posed-image layout; looked for {_LOOKED_FOR}", f)
 
 
-def _load_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
+def _number_lines(path: Path) -> list[tuple[int, list[float]]]:
+    """The numbers of a text file, per line: ``[(line number, numbers)]``; blank and ``#`` lines
+    skipped. IdnError naming the line and the text that is not a number (never numpy's words)."""
     if not path.is_file():
         raise IdnError("file not found", path)
     try:
-        m = np.loadtxt(path, dtype=np.float64, ndmin=2)
-    except ValueError as e:
-        raise IdnError(f"cannot parse numbers: {e}", path) from None
-    if m.size != shape[0] * shape[1]:
-        raise IdnError(f"expected {shape[0]}x{shape[1]} numbers, found {m.size}", path)
-    return m.reshape(shape)
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise IdnError("not a text file of numbers", path) from None
+    rows = []
+    for k, line in enumerate(text.splitlines(), start=1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        try:
+            rows.append((k, [float(x) for x in parts]))
+        except ValueError:
+            bad = next(x for x in parts if not _is_number(x))
+            raise IdnError(f"line {k}: {bad[:40]!r} is not a number", path) from None
+    return rows
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _load_matrix(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    """A ``shape`` matrix written as numbers in a text file (any line layout, e.g. one row a line)."""
+    rows = _number_lines(path)
+    values = [x for _, r in rows for x in r]
+    need = shape[0] * shape[1]
+    if len(values) != need:
+        raise IdnError(
+            f"expected a {shape[0]}x{shape[1]} matrix ({need} numbers), found {len(values)} numbers "
+            f"on {len(rows)} lines",
+            path,
+        )
+    return np.asarray(values, dtype=np.float64).reshape(shape)
+
+
+def _matrix(value: object, shape: tuple[int, int], what: str, path: Path) -> np.ndarray:
+    """A ``shape`` matrix from a JSON value (nested lists or a flat list of numbers)."""
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise IdnError(f"{what} must be {shape[0]}x{shape[1]} numbers, found {_short(value)}", path) from None
+    if a.size != shape[0] * shape[1]:
+        raise IdnError(f"{what} must be {shape[0]}x{shape[1]} numbers, found {a.size}", path)
+    return a.reshape(shape)
+
+
+def _short(value: object) -> str:
+    text = json.dumps(value) if isinstance(value, (list, dict, str, int, float, bool)) or value is None else repr(value)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def _images_in(folder: Path) -> list[Path]:
@@ -128,13 +176,22 @@ def _select(names: list[str], frames: Sequence[str | int] | None, folder: Path) 
     return sorted(set(out))
 
 
-def _pose_c2w(m: np.ndarray, path: Path) -> np.ndarray:
-    """World-to-camera from a camera-to-world 4x4; IdnError if it is not a rigid transform."""
+def _pose_c2w(m: np.ndarray, path: Path, where: str = "") -> np.ndarray:
+    """World-to-camera from a camera-to-world 4x4; IdnError if it is not a rigid transform.
+
+    ``where`` (e.g. ``"line 3: "``) says which pose of the file it is.
+    """
     if not np.all(np.isfinite(m)):
-        raise IdnError("pose is not finite", path)
+        raise IdnError(f"{where}pose is not finite", path)
     R = m[:3, :3]
     if abs(np.linalg.det(R) - 1.0) > 1e-2:
-        raise IdnError(f"pose rotation has determinant {np.linalg.det(R):.3f}, not 1", path)
+        raise IdnError(
+            f"{where}pose rotation has determinant {np.linalg.det(R):.3f}, expected 1 "
+            "(a camera-to-world rotation, row-major)",
+            path,
+        )
+    if not np.allclose(m[3], [0.0, 0.0, 0.0, 1.0], atol=1e-4):
+        raise IdnError(f"{where}pose's last row is {_short(m[3].tolist())}, expected 0 0 0 1", path)
     return np.linalg.inv(m)
 
 
@@ -161,17 +218,22 @@ def _read_idn(folder: Path, frames) -> Scene:
     views = []
     for i in _select(names, frames, folder):
         e = entries[i]
-        try:
-            if "K" in e:
-                K = np.asarray(e["K"], dtype=np.float64).reshape(3, 3)
-            else:
-                K = np.array([[e["fx"], 0, e["cx"]], [0, e["fy"], e["cy"]], [0, 0, 1]], dtype=np.float64)
-            if "cam_from_world" in e:
-                T = np.asarray(e["cam_from_world"], dtype=np.float64).reshape(4, 4)
-            else:
-                T = _pose_c2w(np.asarray(e["world_from_cam"], dtype=np.float64).reshape(4, 4), cj)
-        except (KeyError, ValueError, TypeError) as ex:
-            raise IdnError(f"frame {names[i]!r}: bad camera entry ({type(ex).__name__}: {ex})", cj) from None
+        where = f"frame {names[i]!r}"
+        if not isinstance(e, dict):
+            raise IdnError(f"{where}: bad camera entry (expected an object, found {_short(e)})", cj)
+        if "K" in e:
+            K = _matrix(e["K"], (3, 3), f'{where}: "K"', cj)
+        elif all(k in e for k in ("fx", "fy", "cx", "cy")):
+            f = _matrix([e["fx"], e["fy"], e["cx"], e["cy"]], (1, 4), f'{where}: "fx", "fy", "cx", "cy"', cj)[0]
+            K = np.array([[f[0], 0, f[2]], [0, f[1], f[3]], [0, 0, 1]], dtype=np.float64)
+        else:
+            raise IdnError(f'{where}: bad camera entry (expected "K" or "fx", "fy", "cx", "cy")', cj)
+        if "cam_from_world" in e:
+            T = _matrix(e["cam_from_world"], (4, 4), f'{where}: "cam_from_world"', cj)
+        elif "world_from_cam" in e:
+            T = _pose_c2w(_matrix(e["world_from_cam"], (4, 4), f'{where}: "world_from_cam"', cj), cj, f"{where}: ")
+        else:
+            raise IdnError(f'{where}: bad camera entry (expected "cam_from_world" or "world_from_cam")', cj)
         if not np.all(np.isfinite(T)) or not np.all(np.isfinite(K)):
             raise IdnError(f"frame {names[i]!r}: non-finite K or pose", cj)
         ipath = folder / e.get("image", f"images/{names[i]}")
@@ -240,21 +302,19 @@ def _read_deepvideomvs(folder: Path, frames) -> Scene:
     if not paths:
         raise IdnError("no images", folder / "images")
     K = _load_matrix(folder / "K.txt", (3, 3))
-    try:
-        poses = np.loadtxt(folder / "poses.txt", dtype=np.float64, ndmin=2)
-    except ValueError as e:
-        raise IdnError(f"cannot parse numbers: {e}", folder / "poses.txt") from None
-    if poses.shape != (len(paths), 16):
-        raise IdnError(
-            f"expected {len(paths)} lines of 16 numbers (one per image), found {poses.shape[0]} "
-            f"lines of {poses.shape[1] if poses.ndim == 2 else '?'}",
-            folder / "poses.txt",
-        )
+    pose_path = folder / "poses.txt"
+    rows = _number_lines(pose_path)
+    for k, r in rows:
+        if len(r) != 16:
+            raise IdnError(f"line {k}: expected 16 numbers (a 4x4 camera-to-world pose), found {len(r)}", pose_path)
+    if len(rows) != len(paths):
+        raise IdnError(f"expected {len(paths)} lines of 16 numbers (one per image), found {len(rows)} lines", pose_path)
     names = [p.name for p in paths]
     views = []
     for i in _select(names, frames, folder):
         img = read_image(paths[i])
-        T = _pose_c2w(poses[i].reshape(4, 4), folder / "poses.txt")
+        line, pose = rows[i]
+        T = _pose_c2w(np.asarray(pose, np.float64).reshape(4, 4), pose_path, f"line {line} ({names[i]}): ")
         v = View(
             name=names[i], image=img, K=K.copy(), cam_from_world=T, image_path=paths[i], meta={"layout": "deepvideomvs"}
         )
@@ -310,7 +370,9 @@ def _read_scannet(folder: Path, frames) -> Scene:
 # --------------------------------------------------------------------------------------- tum
 
 
-def _tum_list(path: Path, ncols: int) -> tuple[np.ndarray, list[list[str]]]:
+def _tum_list(path: Path, ncols: int, numbers: bool = False) -> tuple[np.ndarray, list[list[str]]]:
+    """A TUM list: timestamps and the other fields per line; with ``numbers`` the first ``ncols``
+    fields must be numbers (``groundtruth.txt``), checked here where the line is known."""
     if not path.is_file():
         raise IdnError("file not found", path)
     stamps, rows = [], []
@@ -324,7 +386,11 @@ def _tum_list(path: Path, ncols: int) -> tuple[np.ndarray, list[list[str]]]:
         try:
             stamps.append(float(parts[0]))
         except ValueError:
-            raise IdnError(f"line {k + 1}: bad timestamp {parts[0]!r}", path) from None
+            raise IdnError(f"line {k + 1}: bad timestamp {parts[0][:40]!r}", path) from None
+        if numbers:
+            bad = next((x for x in parts[1:ncols] if not _is_number(x)), None)
+            if bad is not None:
+                raise IdnError(f"line {k + 1}: {bad[:40]!r} is not a number (expected {ncols} numbers)", path)
         rows.append(parts[1:])
     return np.asarray(stamps, dtype=np.float64), rows
 
@@ -377,7 +443,7 @@ def tum_intrinsics(folder: Path) -> np.ndarray:
 def _read_tum(folder: Path, frames) -> Scene:
     t_rgb, rgb = _tum_list(folder / "rgb.txt", 2)
     t_dep, dep = _tum_list(folder / "depth.txt", 2)
-    t_gt, gt = _tum_list(folder / "groundtruth.txt", 8)
+    t_gt, gt = _tum_list(folder / "groundtruth.txt", 8, numbers=True)
     if t_rgb.size == 0:
         raise IdnError("no frames listed", folder / "rgb.txt")
     K = tum_intrinsics(folder)

@@ -32,6 +32,7 @@ Config (JSON or YAML), every key optional::
 from __future__ import annotations
 
 import dataclasses
+import errno
 import json
 import time
 from collections.abc import Callable, Iterator
@@ -347,7 +348,8 @@ def plot_history(history: list[dict], path: Path) -> None:
             xs = (np.arange(len(vals)) / max(len(vals) - 1, 1) * 580 + 10).astype(int)
             ys = (290 - (np.log(vals + 1e-9) - lo) / max(hi - lo, 1e-9) * 280).astype(int)
             cv2.polylines(img, [np.stack([xs, ys], 1)], False, (200, 0, 0), 1)
-            cv2.imwrite(str(tmp), img)
+            if not cv2.imwrite(str(tmp), img):  # False on a full disk: no truncated plot renamed into place
+                raise OSError(errno.EIO, "could not write the loss plot", str(path)) from None
 
 
 def _batches(cfg: TrainOptions, rng: np.random.Generator) -> Iterator[list[Sample]]:

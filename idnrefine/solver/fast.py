@@ -1031,3 +1031,27 @@ def downsample_numba(
 
 def numba_available() -> bool:
     return HAVE_NUMBA and os.environ.get("IDNREFINE_NO_NUMBA", "") == ""
+
+
+def kernels_cached() -> bool:
+    """True when numba's on-disk cache holds every solver kernel for this source and numba version.
+
+    Compiling them takes ~30 s on the first run after an install (or an edit of this file): the
+    CLI says so first. numba writes ``__pycache__/fast.KERNEL-LINE.pyXY.nbi`` (an index: numba's
+    version, this file's mtime and size, the compiled signatures) next to this file, else under
+    ``NUMBA_CACHE_DIR`` / the user cache; its own locator finds the index, which we read as numba
+    does (an index of another numba version or of an older source counts as absent). Without
+    numba nothing is compiled (True); where caching is off every process compiles (False).
+    """
+    if not numba_available():
+        return True
+    for kernel in (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb):
+        index = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
+        if index is None:  # a NullCache: compiled in every process
+            return False
+        try:
+            if not index._load_index():
+                return False
+        except Exception:  # an unreadable index is recompiled by numba, so it is not a cache
+            return False
+    return True
