@@ -455,11 +455,12 @@ def colmap_cmd(workspace: str, out: str, input_: str, **run: Any) -> None:
 @run_options
 def refine_cmd(input_path: str, out: str, layout: str, input_: str, input_layout: bool, **run: Any) -> None:
     """Refine the depth maps of a COLMAP workspace, a deep-MVS network's output or OpenMVS."""
+    _note_output(out)
     _passive_omp()
     from idnrefine.pipeline import run_refine
 
     options = dataclasses.replace(_run_options(**run), input_layout=input_layout)
-    bar, progress = _progress_bar()
+    bar, progress = _progress_bar(device=options.device)
     try:
         s = run_refine(input_path, out, options, layout=layout, colmap_input=input_, progress=progress)
     finally:
@@ -531,7 +532,7 @@ def fuse_cmd(
     type=click.Path(path_type=str),
     default=None,
     help="Write the metrics here. Default: PRED/eval.json when PRED is an output workspace of "
-    "idnrefine colmap/mvs, else none (PRED may be someone's input).",
+    "idnrefine colmap/refine/mvs, else none (PRED may be someone's input).",
 )
 @click.option("--align", is_flag=True, help="Median scale alignment per view (up-to-scale predictions).")
 def eval_cmd(pred, gt, json_path, align):
@@ -545,7 +546,7 @@ def eval_cmd(pred, gt, json_path, align):
     else:
         click.echo(
             f"{r['matched']} views matched; no json written ({pred} is not an output workspace of "
-            "idnrefine colmap/mvs; use --json PATH)"
+            "idnrefine colmap/refine/mvs; use --json PATH)"
         )
 
 

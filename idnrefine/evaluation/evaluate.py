@@ -125,11 +125,11 @@ def format_table(rows: dict[str, dict[str, float]]) -> str:
 
 
 #: the commands whose output workspaces ``eval`` writes its JSON into by default
-OWN_OUTPUT_COMMANDS = ("colmap", "mvs")
+OWN_OUTPUT_COMMANDS = ("colmap", "refine", "mvs")
 
 
 def default_json_path(pred: str | Path) -> Path | None:
-    """``PRED/eval.json`` when ``pred`` is an output workspace of ``idnrefine colmap`` / ``mvs``
+    """``PRED/eval.json`` when ``pred`` is an output workspace of ``idnrefine colmap`` / ``refine`` / ``mvs``
     (its ``summary.json`` says so), else None: any COLMAP dense workspace reads as a prediction,
     and someone's input must not be written into."""
     from idnrefine.io.workspace import WorkspaceLayout
