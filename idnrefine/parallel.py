@@ -168,9 +168,19 @@ def run_local(
                         on_done(job.name, out[job.name])
         except BaseException:
             # an error or an interrupt (Ctrl-C, SIGTERM): views not started are dropped; the ones
-            # running finish their (atomic) writes while the pool shuts down
+            # running finish their (atomic) writes while the pool shuts down, and are still
+            # reported, so that the caller records them as done (its manifest) and a rerun skips them
             for p in pending:
                 p.cancel()
+            pool.shutdown(wait=True)
+            for f in pending:
+                if f.done() and not f.cancelled() and f.exception() is None and futures[f].name not in out:
+                    out[futures[f].name] = f.result()
+                    if on_done:
+                        try:
+                            on_done(futures[f].name, out[futures[f].name])
+                        except Exception:  # best effort while unwinding: the original error wins
+                            pass
             raise
     return out
 

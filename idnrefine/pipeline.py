@@ -713,12 +713,23 @@ def _run_locked(
 
         with ThreadPoolExecutor(max_workers=1, thread_name_prefix="idnrefine-write") as writer:
             pending = None
-            for job in jobs:
-                say("refine", len(skipped) + len(refined), n_targets)
-                stats, write = compute_view(job, scene, predictions if is_mvs else None)
+            try:
+                for job in jobs:
+                    say("refine", len(skipped) + len(refined), n_targets)
+                    stats, write = compute_view(job, scene, predictions if is_mvs else None)
+                    settle(pending)
+                    pending = (writer.submit(write), job.name, stats)
                 settle(pending)
-                pending = (writer.submit(write), job.name, stats)
-            settle(pending)
+                pending = None
+            except BaseException:
+                # interrupted (Ctrl-C, SIGTERM) or failed: the write in flight still completes (it
+                # is atomic); record its view so that a rerun skips it instead of redoing it
+                if pending is not None:
+                    try:
+                        settle(pending)
+                    except Exception:  # the original error wins
+                        pass
+                raise
     elif jobs:
         _run_jobs(jobs, o, finished)
         refined.sort(key=targets.index)

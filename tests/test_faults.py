@@ -10,6 +10,7 @@ as root, who writes anyway); where ``mount`` is not permitted they skip, saying 
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 import shutil
@@ -274,10 +275,12 @@ def test_sigterm_exits_like_sigint(workspace, tmp_path):
                                        str(target), *args], env=_env(), cwd=ROOT, capture_output=True, text=True,
                                       timeout=300)
         assert runs[target].returncode == 0, runs[target].stderr
-    # the view whose write the interrupt let finish is complete on disk, but the run manifest
-    # (pipeline.run_views) records a view only in its `finished` step, which the interrupt skips:
-    # the rerun may redo it ("its input changed"), with the same maps. Counts are not checked.
+    # the view whose write the interrupt let finish is recorded as done (the runner settles the
+    # write in flight before it unwinds): the rerun skips every complete view, redoes none
     assert f"{len(names)} views (" in runs[out].stdout, runs[out].stdout
+    assert "redone" not in runs[out].stderr, runs[out].stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert len(s["already_done"]) == len(names) - len(s["refined"]) and not s["redone_changed"]
     assert _maps(out) == _maps(ref) and len(_maps(ref)) == 3 * len(names)
 
 

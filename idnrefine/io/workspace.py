@@ -347,6 +347,17 @@ class OutputWorkspace(WorkspaceLayout):
         tmp = Path(tempfile.mkdtemp(prefix=".sparse.", dir=self.root))
         try:
             rec.write(str(tmp))
+            # pycolmap truncates files silently on a full disk: read the model back before it
+            # replaces the old one
+            try:
+                back = pycolmap.Reconstruction(str(tmp))
+                same = back.num_images() == rec.num_images() and back.num_points3D() == rec.num_points3D()
+            except Exception:
+                same = False
+            if not same:
+                import errno
+
+                raise OSError(errno.ENOSPC, "the sparse model could not be written in full (disk full?)", str(sparse))
             for f in tmp.iterdir():
                 os.replace(f, sparse / f.name)
         finally:
