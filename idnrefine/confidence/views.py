@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from idnrefine.geometry import camera_to_world, world_to_camera
 from idnrefine.records import Scene, View
 
 
@@ -87,12 +88,12 @@ def _scores_from_poses(scene: Scene, min_angle_deg: float, samples: int = 12) ->
         r = np.linalg.inv(va.K) @ np.stack([uu.ravel(), vv.ravel(), np.ones(uu.size)])
         depths = np.geomspace(max(lo, 1e-6), max(hi, lo * 1.01, 1e-6), 5)
         P = np.concatenate([r * d for d in depths], 1)  # (3, M) in camera a
-        Xw = va.world_from_cam[:3, :3] @ P + va.world_from_cam[:3, 3:4]
-        mid = va.world_from_cam[:3, :3] @ (r * np.sqrt(lo * hi)) + va.world_from_cam[:3, 3:4]
+        Xw = camera_to_world(P.T, va.cam_from_world).T
+        mid = camera_to_world((r * np.sqrt(lo * hi)).T, va.cam_from_world).T
         for b, vb in enumerate(views):
             if b == a:
                 continue
-            Pb = vb.cam_from_world[:3, :3] @ Xw + vb.cam_from_world[:3, 3:4]
+            Pb = world_to_camera(Xw.T, vb.cam_from_world).T
             q = vb.K @ Pb
             z = q[2]
             with np.errstate(divide="ignore", invalid="ignore"):

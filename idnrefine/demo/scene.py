@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from idnrefine.geometry import camera_to_world, world_to_camera
 from idnrefine.records import Scene, View
 
 
@@ -299,14 +300,14 @@ def make_demo_scene(
         r1 = (Kinv @ np.stack([u, vv, np.ones(u.size)])).T
         d1 = d * (n * r0).sum(1) / (n * r1).sum(1)
         Pc = r1 * d1[:, None]
-        Pw = (v.world_from_cam[:3, :3] @ Pc.T).T + v.world_from_cam[:3, 3]
+        Pw = camera_to_world(Pc, v.cam_from_world)
         pts.append(Pw)
     P = np.concatenate(pts)
     obs: dict[str, np.ndarray] = {}  # every view's entry is set below
     tracks = np.zeros(len(P), dtype=np.int64)
     for v in views:
         assert v.gt_depth is not None
-        Pc = (v.cam_from_world[:3, :3] @ P.T).T + v.cam_from_world[:3, 3]
+        Pc = world_to_camera(P, v.cam_from_world)
         z = Pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
             uv = (v.K @ Pc.T).T

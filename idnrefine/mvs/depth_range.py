@@ -18,6 +18,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from idnrefine.geometry import world_to_camera
 from idnrefine.records import Scene, View
 
 #: factors by which a measured range is widened (points miss the nearest/farthest surfaces, and the
@@ -45,7 +46,7 @@ def range_from_points(view: View, scene: Scene) -> tuple[float, float, float] | 
     if scene.points is None or view.point_ids is None or len(view.point_ids) < MIN_POINTS:
         return None
     X = np.asarray(scene.points)[np.asarray(view.point_ids)]
-    z = (view.cam_from_world[:3, :3] @ X.T + view.cam_from_world[:3, 3:4])[2]
+    z = world_to_camera(X, view.cam_from_world)[:, 2]
     z = z[np.isfinite(z) & (z > 0)]
     if z.size < MIN_POINTS:
         return None
@@ -92,7 +93,7 @@ def triangulate_depths(
     X = cv2.triangulatePoints(P1, P2, p1[:, keep], p2[:, keep])
     X = X[:3] / np.where(np.abs(X[3:]) > 1e-12, X[3:], 1e-12)
     z1 = X[2]
-    z2 = (T[:3, :3] @ X + T[:3, 3:4])[2]
+    z2 = world_to_camera(X.T, T)[:, 2]
     ok = np.isfinite(z1) & (z1 > 0) & (z2 > 0)
     return z1[ok]
 

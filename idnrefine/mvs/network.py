@@ -36,7 +36,7 @@ WEIGHTS_DIR = Path(__file__).parent / "weights"
 DEFAULT_WEIGHTS = WEIGHTS_DIR / "idn_mvs.pt"
 
 
-@dataclass
+@dataclass(frozen=True)
 class NetworkConfig:
     """Sizes of :class:`IDNMVSNet`.
 
@@ -53,6 +53,20 @@ class NetworkConfig:
     channels3d: int = 8
     planes: int = 48
     normal_channels: int = 16
+
+    def check(self) -> NetworkConfig:
+        """IdnError naming the first size that cannot build a network (checkpoint or config)."""
+        from idnrefine.errors import IdnError
+
+        for name in ("features", "groups", "channels3d", "planes", "normal_channels"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise IdnError(f"network {name} must be a positive integer, got {v!r}")
+        if self.features % self.groups:
+            raise IdnError(f"network features ({self.features}) must be divisible by groups ({self.groups})")
+        if self.planes < 2:
+            raise IdnError(f"network planes must be at least 2, got {self.planes}")
+        return self
 
     @classmethod
     def small(cls) -> NetworkConfig:
@@ -272,7 +286,11 @@ def load_checkpoint(path: str | Path, device="cpu") -> tuple[IDNMVSNet, dict]:
         raise IdnError(f"cannot read weights ({type(exc).__name__})", path) from None
     if not isinstance(state, dict) or state.get("format") != "idnrefine-mvs":
         raise IdnError("not an idnrefine mvs checkpoint", path)
-    model = IDNMVSNet(NetworkConfig(**state["network"])).to(device)
+    try:
+        config = NetworkConfig(**state["network"]).check()
+    except TypeError as exc:
+        raise IdnError(f"checkpoint's network config is not ours ({exc})", path) from None
+    model = IDNMVSNet(config).to(device)
     model.load_state_dict(state["model"])
     model.eval()
     return model, state

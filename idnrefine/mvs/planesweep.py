@@ -92,6 +92,23 @@ class PlaneSweepConfig:
     sgm_edge: float = 8.0
     sgm_stages: int = 1
 
+    def check(self) -> PlaneSweepConfig:
+        """IdnError naming the first parameter out of its range."""
+        from idnrefine.errors import IdnError
+
+        if not self.stages or any(s.scale <= 0 or s.planes < 2 for s in self.stages):
+            raise IdnError(f"plane sweep stages need scale > 0 and at least 2 planes, got {self.stages!r}")
+        for name, low in (("window", 1), ("guided_radius", 0), ("chunk", 1), ("band", 0), ("sgm_stages", 0)):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < low:
+                raise IdnError(f"plane sweep {name} must be an integer >= {low}, got {v!r}")
+        if self.best_k is not None and self.best_k < 1:
+            raise IdnError(f"plane sweep best_k must be at least 1, got {self.best_k}")
+        for name in ("guided_eps", "tau", "min_texture", "sgm_p1", "sgm_p2", "sgm_edge"):
+            if not getattr(self, name) >= 0:
+                raise IdnError(f"plane sweep {name} must be >= 0, got {getattr(self, name)!r}")
+        return self
+
 
 @dataclass
 class PlaneSweepResult:

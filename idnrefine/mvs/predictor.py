@@ -26,7 +26,7 @@ class PlaneSweepPredictor:
     name = "planesweep"
 
     def __init__(self, config: PlaneSweepConfig | None = None) -> None:
-        self.config = config or PlaneSweepConfig()
+        self.config = (config or PlaneSweepConfig()).check()
 
     @torch.no_grad()
     def __call__(

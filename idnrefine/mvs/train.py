@@ -119,7 +119,10 @@ def network_config(spec) -> NetworkConfig:
     if spec == "full":
         return NetworkConfig.full()
     if isinstance(spec, dict):
-        return NetworkConfig(**spec)
+        try:
+            return NetworkConfig(**spec).check()
+        except TypeError as exc:
+            raise IdnError(f"network: {exc}") from None
     raise IdnError(f"network must be 'small', 'full' or a mapping, got {spec!r}")
 
 
