@@ -58,6 +58,9 @@ def _catch_sigterm(ctx: click.Context) -> None:
     if threading.current_thread() is not threading.main_thread():
         return
     try:
+        # cv2 before pycolmap: the other order makes cv2's PNG encoder free() through the wrong
+        # zlib and abort (seen in a fresh venv of opencv-python-headless 5.1 + pycolmap 4.2.1)
+        import cv2  # noqa: F401
         import pycolmap  # noqa: F401
     except ImportError:  # pragma: no cover - a dependency; fine without it
         pass

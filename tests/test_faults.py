@@ -552,3 +552,21 @@ def test_compile_notice_before_the_solver(workspace, tmp_path, monkeypatch, cach
     # an error found before the solver runs is still one line alone
     r = CliRunner().invoke(main, ["colmap", str(tmp_path / "nope"), "-o", str(tmp_path / "o2"), *SMALL])
     assert r.exit_code == 2 and len(r.stderr.splitlines()) == 1, r.stderr
+
+
+def test_cv2_png_encoding_survives_the_clis_imports():
+    """Importing pycolmap before cv2 made cv2's PNG encoder abort (free(): invalid pointer) in a
+    fresh virtual environment; the CLI imports them in the order that works. In a subprocess: an
+    abort would take pytest down."""
+    code = (
+        "import threading, click\n"
+        "from idnrefine import cli\n"
+        "cli._catch_sigterm(click.Context(cli.main))\n"
+        "import cv2, numpy as np\n"
+        "def enc():\n"
+        "    for _ in range(10):\n"
+        "        cv2.imencode('.png', (np.random.rand(64, 64) * 65535).astype(np.uint16))\n"
+        "t = threading.Thread(target=enc); t.start(); t.join(); enc(); print('ok')\n"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0 and r.stdout.strip() == "ok", r.stderr[-2000:]
