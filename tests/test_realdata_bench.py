@@ -1,0 +1,116 @@
+"""benchmarks/realdata.py: its pure functions on tiny synthetic maps, and one real build of case (b)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks import realdata as rd  # noqa: E402
+
+
+def test_sparsification_and_ause_known_answer():
+    """Errors 1..10: a confidence ranking them exactly is the oracle (AUSE 0); the reversed ranking's curve is
+    the mean of the 10k largest errors, so its AUSE is the mean gap of the two, 4.5 (by hand below)."""
+    err = np.arange(1.0, 11.0)
+    oracle = rd.sparsification(err)
+    assert np.allclose(oracle, [np.mean(err[:k]) for k in range(1, 11)])
+    assert rd.ause(err, -err) == pytest.approx(0.0)
+    worst = [np.mean(err[::-1][:k]) for k in range(1, 11)]
+    assert np.allclose(rd.sparsification(err, err), worst)
+    assert rd.ause(err, err) == pytest.approx(np.mean(np.array(worst) - oracle))
+    assert rd.ause(err, err) == pytest.approx(4.5)  # gap at k: (11 - k) - (k + 1) / 2 ... averaged: 4.5
+
+
+def test_ties_give_the_flat_curve():
+    """A constant confidence says nothing: the curve is the overall mean everywhere, whatever the pixel order."""
+    err = np.array([5.0, 1.0, 3.0, 7.0, 2.0, 9.0, 4.0, 8.0, 6.0, 10.0])
+    assert np.allclose(rd.sparsification(err, np.ones_like(err)), err.mean())
+    assert rd.half_ratio(err, np.ones_like(err)) == pytest.approx(1.0)
+
+
+def test_half_ratio():
+    err = np.array([1.0, 1.0, 3.0, 3.0])
+    assert rd.half_ratio(err, np.array([4.0, 3.0, 2.0, 1.0])) == pytest.approx(1 / 3)
+    assert rd.half_ratio(err, np.array([1.0, 2.0, 3.0, 4.0])) == pytest.approx(3.0)
+
+
+def test_nearest_fill():
+    d = np.zeros((5, 7), np.float32)
+    d[0, 0], d[4, 6] = 1.0, 2.0
+    out = rd.nearest_fill(d)
+    assert out[0, 0] == 1.0 and out[4, 6] == 2.0
+    assert out[1, 1] == 1.0 and out[3, 5] == 2.0 and out[0, 2] == 1.0
+    assert (out > 0).all()
+    assert (rd.nearest_fill(np.zeros((3, 3), np.float32)) == 0).all()
+
+
+def test_guided_filter_keeps_constants_and_edges():
+    rng = np.random.default_rng(0)
+    guide = np.zeros((32, 32, 3))
+    guide[:, 16:] = 1.0
+    guide += 0.01 * rng.standard_normal(guide.shape)
+    const = np.full((32, 32), 2.5)
+    assert np.allclose(rd.guided_filter(guide, const, 4, 1e-3), 2.5, atol=1e-4)
+    step = np.where(np.arange(32) < 16, 1.0, 3.0)[None].repeat(32, 0)
+    out = rd.guided_filter(guide, step, 4, 1e-4)
+    assert abs(out[16, 8] - 1.0) < 0.05 and abs(out[16, 24] - 3.0) < 0.05  # the guide's edge is kept
+    grey = rd.guided_filter(guide[..., 0], step, 4, 1e-4)
+    assert abs(grey[16, 8] - 1.0) < 0.05
+
+
+def test_confidence_filter_fills_from_valid_pixels_only():
+    image = np.full((24, 24, 3), 128, np.uint8)
+    depth = np.zeros((24, 24), np.float32)
+    depth[::3, ::3] = 2.0
+    out = rd.confidence_filter(image, depth, (depth > 0).astype(np.float32), radius=3)
+    assert np.nanmax(np.abs(out - 2.0)) < 1e-3  # zeros (holes) do not pull the normalised mean down
+    lonely = np.zeros((24, 24), np.float32)
+    lonely[0, 0] = 1.0
+    far = rd.confidence_filter(image, lonely, (lonely > 0).astype(np.float32), radius=2)
+    assert np.isnan(far[20, 20])  # no support: a hole, counted incomplete
+
+
+def test_view_scores_counts_holes_and_splits_pixels():
+    K = np.array([[50.0, 0, 15.5], [0, 50.0, 11.5], [0, 0, 1]])
+    gt = np.full((24, 32), 2.0, np.float32)
+    gt[0, :] = 0  # no sensor depth: not scored
+    inp = np.where(np.arange(32)[None] < 16, 2.0, 0).repeat(24, 0).astype(np.float32)
+    pred = inp.copy()
+    pred[:, 16:24] = 2.2  # filled 10 % off; the last 8 columns stay holes (NaN)
+    pred[:, 24:] = np.nan
+    s = rd.view_scores(pred, gt, inp > 0, K, conf=np.where(inp > 0, 1.0, 0.5))
+    assert s["completeness"] == pytest.approx(0.75)
+    assert s["own_abs_rel"] == pytest.approx(0.0) and s["filled_abs_rel"] == pytest.approx(0.1)
+    assert s["abs_rel"] == pytest.approx(0.1 * 8 / 24)
+    assert s["half_ratio"] < 0.5 and s["ause"] == pytest.approx(0.0, abs=1e-9)
+    assert s["normal_median"] < 1.0  # a fronto-parallel plane, fitted on both sides
+
+
+def test_pick_references_away_from_the_ends():
+    frames = [f"{i:05d}.png" for i in range(93)]
+    refs = rd.pick_references(frames, 12)
+    assert len(refs) == 12 and refs[0] == frames[rd.REF_MARGIN] and refs[-1] == frames[-1 - rd.REF_MARGIN]
+    assert rd.split_names(rd.Recording(Path("."), frames, np.eye(3), {}), "check") == frames[-23:]
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_case_b_builds_and_prints_every_peer(hololens, tmp_path, capsys):
+    """Case (b) for 3 check-split views (SfM on the frames within 6 of a reference): every peer is in the table.
+    About 2-4 minutes on 2 shared cores (SIFT, matching, the CLI)."""
+    res = rd.main(["--data", str(hololens), "--split", "check", "--views", "3", "--cases", "b", "--sfm-window", "6",
+                   "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "b.json")])
+    out = capsys.readouterr().out
+    for label in ("input", "nearest fill", "guided filter", "FBS", "single-scale solver", "idnrefine"):
+        assert f"| {label}" in out
+    sfm = res["build"]["sfm"]
+    assert sfm["max_pose_change"] < 1e-4 and sfm["mean_track_length"] > 2 and sfm["points"] > 100
+    m = res["cases"]["b"]["methods"]
+    assert m["idnrefine"]["completeness"] > 0.9 > m["input"]["completeness"]
+    assert (tmp_path / "b.json").is_file() and len(list((tmp_path / "cache").rglob("previews/*.png"))) == 3
