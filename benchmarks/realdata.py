@@ -52,6 +52,9 @@ from idnrefine.io.preview import colorize_depth, strip_range  # noqa: E402
 from idnrefine.mvs.depth_range import FAR_MARGIN, NEAR_MARGIN, RANGE_PERCENTILE  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "hololens-000"
+TUM = ROOT.parent / "shared" / "data" / "tum-frame"
+#: the TUM frame's freiburg3 intrinsics (its README), depth in metres = value / 5000
+K_TUM, TUM_SCALE = np.array([[535.4, 0, 320.1], [0, 539.2, 247.6], [0, 0, 1]]), 5000.0
 TOOLS = ROOT.parent / "shared" / "tools"
 CACHE = ROOT / ".cache" / "realdata"
 #: ground truth counts where the sensor measured a depth in this range (metres)
@@ -63,6 +66,7 @@ CASES = {
     "b": "sparse (SfM points)",
     "c": "idnrefine mvs",
     "d": "speckled (SGBM, unfiltered)",
+    "e": "TUM frame, 30 % of its depth hidden in blobs (single view, no pose, no split; extra)",
 }
 FRACTIONS = np.arange(1, 11) / 10.0  # sparsification: the most confident 10 %, 20 %, ..., 100 %
 
@@ -293,6 +297,48 @@ class Recording:
     def size(self) -> tuple[int, int]:
         h, w = self.image(self.names[0]).shape[:2]
         return w, h
+
+
+class TumFrame(Recording):
+    """The TUM RGB-D frame as a one-view recording (``color.png``, ``depth.png``; no pose)."""
+
+    @classmethod
+    def read(cls, root: Path) -> TumFrame:
+        return cls(root, ["color.png"], K_TUM.copy(), {"color.png": np.eye(4)})
+
+    def image(self, name: str) -> np.ndarray:
+        return read_image(self.root / name)
+
+    def gt(self, name: str) -> np.ndarray:
+        return load_map(self.root / "depth.png", kind="depth", depth_scale=TUM_SCALE)
+
+
+def hide_blobs(ok: np.ndarray, fraction: float, seed: int) -> np.ndarray:
+    """Discs of radius 10-40 px over ``fraction`` of the ``ok`` pixels (tests/test_solver_realdata.py's cut)."""
+    rng = np.random.default_rng(seed)
+    h, w = ok.shape
+    hide = np.zeros((h, w), np.uint8)
+    while (hide.astype(bool) & ok).sum() < fraction * ok.sum():
+        cv2.circle(hide, (int(rng.integers(0, w)), int(rng.integers(0, h))), int(rng.integers(10, 40)), 1, -1)
+    return hide.astype(bool) & ok
+
+
+def build_tum(frame: TumFrame, ws: Path, fraction: float = 0.3, seed: int = 0) -> None:
+    """A one-view COLMAP workspace of the TUM frame: its depth with blobs hidden as ``.geometric.bin``; the
+    model (identity pose) and its points written by idnrefine's own workspace writer (points from the depth)."""
+    from idnrefine.io.workspace import OutputWorkspace
+    from idnrefine.records import Scene, View
+
+    name = frame.names[0]
+    gt = frame.gt(name)
+    given = np.where(hide_blobs(valid(gt), fraction, seed), 0, gt).astype(np.float32)
+    if ws.exists():
+        shutil.rmtree(ws)
+    view = View(name=name, image=frame.image(name), K=frame.K, cam_from_world=np.eye(4), depth=given,
+                image_path=frame.root / name)
+    OutputWorkspace(ws).init_from_scene(Scene(views=[view]))
+    colmap_dense.write_array(ws / "stereo" / "depth_maps" / f"{name}.geometric.bin", given)
+    colmap_dense.write_array(ws / "stereo" / "normal_maps" / f"{name}.geometric.bin", plane_normals(given, frame.K))
 
 
 def split_names(seq: Recording, split: str) -> list[str]:
@@ -637,7 +683,8 @@ def stereo_view(seq: Recording, frames: list[str], rec, name: str, max_tries: in
         if check["usable"] and (best is None or check["agreeing"] > best[3]["agreeing"]):
             best = (src, rect, rng, check, depth)
     if best is None:
-        return {"info": {"partner": None, "tried": tried, "why": "no candidate passes the SfM check"}}
+        why = "no candidate passes the SfM check" if tried else "no rectifiable partner 3-15 frames away"
+        return {"info": {"partner": None, "tried": tried, "why": why}}
     src, rect, rng, check, depth = best
     raw = sgbm_depth(seq.K, seq.image(name), seq.image(src), rect, rng, filtered=False)
     res = epipolar_residuals(seq.K, seq.image(name), seq.image(src), T, seq.cam_from_world[src], rect)
@@ -750,8 +797,9 @@ def score_view(seq: Recording, name: str, inp: CaseInput, refined, previews: Pat
     def add(label, fn):
         t0 = time.time()
         d, n, c = fn()
+        seconds = time.time() - t0  # the method alone, not its scoring
         s = view_scores(d, gt, own, K, normal=n, conf=c, gt_normal=gn)
-        s["seconds"] = time.time() - t0
+        s["seconds"] = seconds
         rows[label], depths[label] = s, d
 
     add("input", lambda: (inp.depth, inp.normal, conf_in))
@@ -806,7 +854,7 @@ def case_result(seq: Recording, refs: list[str], inputs: dict[str, CaseInput], o
         if label == "idnrefine":
             means["seconds"] = run["seconds_per_view"]
         methods[label] = means
-    return {"views": refs, "methods": methods, "per_view": per_view, "run": run}
+    return {"views": refs, "methods": methods, "per_view": per_view, "run": run, "previews": str(previews)}
 
 
 def case_dir(cache: Path, split: str, nviews: int, window: int) -> Path:
@@ -817,7 +865,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--split", choices=("check", "tuning"), default="check")
-    ap.add_argument("--cases", default="a,b,c,d", help="comma-separated: a stereo, b sparse, c mvs, d speckled")
+    ap.add_argument("--cases", default="a,b,c,d",
+                    help="comma-separated: a stereo, b sparse, c mvs, d speckled; e: the TUM frame (extra)")
     ap.add_argument("--views", type=int, default=12, help="reference views per split")
     ap.add_argument("--cache", default=str(CACHE))
     ap.add_argument("--json", default=None, help="write every number here")
@@ -829,7 +878,7 @@ def main(argv: list[str] | None = None) -> dict:
     cases = [c for c in args.cases.split(",") if c and not (c == "c" and args.skip_mvs)]
     unknown = set(cases) - set(CASES)
     if unknown:
-        ap.error(f"unknown cases {sorted(unknown)}; choose from a,b,c,d")
+        ap.error(f"unknown cases {sorted(unknown)}; choose from a,b,c,d,e")
 
     seq = Recording.read(Path(args.data))
     frames = split_names(seq, args.split)
@@ -840,24 +889,17 @@ def main(argv: list[str] | None = None) -> dict:
     base.mkdir(parents=True, exist_ok=True)
     result: dict = {"split": args.split, "frames": [frames[0], frames[-1], len(frames)], "refs": refs,
                     "gt_range_m": GT_RANGE, "cases": {}}
-    print(f"hololens-000 {args.split}: frames {frames[0]}..{frames[-1]} ({len(frames)}), "
-          f"{len(refs)} references, cache {base}\n")
+    if set(cases) - {"e"}:
+        print(f"hololens-000 {args.split}: frames {frames[0]}..{frames[-1]} ({len(frames)}), "
+              f"{len(refs)} references, cache {base}\n")
 
-    # (b) the SfM model every case stands on (poses, points for the pair checks and depth ranges)
-    names = sfm_frames(frames, refs, args.sfm_window)
-    sfm = base / "sfm"
-    timing_file = sfm / "timing.json"
-    if not (sfm / "model" / "points3D.bin").is_file():
-        sfm.mkdir(parents=True, exist_ok=True)
-        timing_file.write_text(json.dumps(build_sfm(seq, names, sfm)))
-    build = {"sfm": {**json.loads(timing_file.read_text()), **sfm_checks(seq, sfm / "model", refs)}}
-    print_sfm(build["sfm"])
+    build: dict = {}
     ws_b = base / "b" / "workspace"
-    if not (ws_b / "sparse" / "points3D.bin").is_file():
-        write_workspace(ws_b, seq, sfm / "model", names, {}, "geometric")
-
+    if set(cases) - {"e"}:
+        build["sfm"] = build_sfm_cached(seq, sfm_frames(frames, refs, args.sfm_window), refs, base, ws_b)
+        print_sfm(build["sfm"])
     if {"a", "d"} & set(cases):
-        build["stereo"] = build_stereo(seq, frames, names, refs, base, ws_b)
+        build["stereo"] = build_stereo(seq, frames, refs, base, ws_b)
         print_stereo(build["stereo"])
     result["build"] = build
 
@@ -868,10 +910,10 @@ def main(argv: list[str] | None = None) -> dict:
             continue
         res["seconds_total"] = time.time() - t0
         result["cases"][c] = res
-        print(table(f"({c}) {CASES[c]}, {args.split} split: {len(res['views'])} views, mean over views",
-                    res["methods"]))
+        where = "" if c == "e" else f", {args.split} split"
+        print(table(f"({c}) {CASES[c]}{where}: {len(res['views'])} views, mean over views", res["methods"]))
         print(f"\n(case {c}: {res['seconds_total']:.0f} s incl. the CLI's {res['run']['seconds']:.0f} s"
-              f"{' (cached run)' if res['run'].get('cached') else ''}; previews in {base / c / 'previews'})\n",
+              f"{' (cached run)' if res['run'].get('cached') else ''}; previews in {res['previews']})\n",
               flush=True)
     print(NOTES)
     if args.json:
@@ -899,8 +941,20 @@ def _json(o):
     return str(o)
 
 
-def build_stereo(seq: Recording, frames: list[str], names: list[str], refs: list[str], base: Path,
-                 ws_b: Path) -> dict:
+def build_sfm_cached(seq: Recording, names: list[str], refs: list[str], base: Path, ws_b: Path) -> dict:
+    """(b): the SfM model every case stands on (poses, points for the pair checks and depth ranges) and the
+    sparse workspace, built once into ``base``; its checks are recomputed (cheap)."""
+    sfm = base / "sfm"
+    timing_file = sfm / "timing.json"
+    if not (sfm / "model" / "points3D.bin").is_file():
+        sfm.mkdir(parents=True, exist_ok=True)
+        timing_file.write_text(json.dumps(build_sfm(seq, names, sfm)))
+    if not (ws_b / "sparse" / "points3D.bin").is_file():
+        write_workspace(ws_b, seq, sfm / "model", names, {}, "geometric")
+    return {**json.loads(timing_file.read_text()), **sfm_checks(seq, sfm / "model", refs)}
+
+
+def build_stereo(seq: Recording, frames: list[str], refs: list[str], base: Path, ws_b: Path) -> dict:
     """SGBM maps for the references and for the source views idnrefine will check them against (a user's
     COLMAP would have maps for every image); cached in ``base/stereo``. References without a usable
     partner are dropped."""
@@ -941,7 +995,7 @@ def run_case(
     c: str, seq: Recording, refs: list[str], base: Path, ws_b: Path, build: dict, rebuild: bool
 ) -> dict | None:
     """Build case ``c``'s workspace (cached), run the CLI on it, score it with its peers."""
-    folder = base / c
+    folder = base.parents[2] / "tum-frame" / "e" if c == "e" else base / c
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / "out"
     if c == "b":
@@ -964,6 +1018,14 @@ def run_case(
                             maps, map_type)
         run = cached_run(out, ["colmap", str(ws), "-o", str(out), "--device", "cpu", *target_flags(views)], views,
                          rebuild)
+        scene = {v.name: v for v in _read_colmap(ws, views)}
+        inputs = {n: CaseInput(scene[n].depth, None, scene[n].normal) for n in views}
+    elif c == "e":
+        seq = TumFrame.read(TUM)
+        ws, views = folder / "workspace", seq.names
+        if rebuild or not (ws / "sparse" / "points3D.bin").is_file():
+            build_tum(seq, ws)
+        run = cached_run(out, ["colmap", str(ws), "-o", str(out), "--device", "cpu"], views, rebuild)
         scene = {v.name: v for v in _read_colmap(ws, views)}
         inputs = {n: CaseInput(scene[n].depth, None, scene[n].normal) for n in views}
     else:  # (c): idnrefine mvs on the sparse workspace; its cached initial prediction is the peers' input
@@ -996,11 +1058,17 @@ def print_sfm(s: dict) -> None:
           f"{s['seconds_triangulate']:.0f} s triangulation\n")
 
 
+def _drop_reason(name: str, st: dict) -> str:
+    tried = st["views"][name]["tried"]
+    return f"{name} ({'SfM check failed' if tried else 'no rectifiable partner'})"
+
+
 def print_stereo(st: dict) -> None:
     kept = st["refs_kept"]
     print(f"Stereo (SGBM, block {BLOCK}, disparities <= {MAX_DISPARITIES}): {len(kept)} of "
           f"{len(kept) + len(st['refs_dropped'])} references have a usable partner (dropped: "
-          f"{', '.join(st['refs_dropped']) or 'none'}); {len(st['maps'])} maps with the source views; "
+          f"{', '.join(map(_drop_reason, st['refs_dropped'], [st] * len(st['refs_dropped']))) or 'none'}); "
+          f"{len(st['maps'])} maps with the source views; "
           f"{st['seconds']:.0f} s")
     print("\n| reference | partner | baseline m | view ° | vertical | disparities | SfM ratio (pts) | epipolar px | "
           "rectified px | filtered cov / Abs Rel | unfiltered cov / Abs Rel |")
