@@ -103,7 +103,7 @@ def test_pick_references_away_from_the_ends():
 @pytest.mark.slow
 def test_case_b_builds_and_prints_every_peer(hololens, tmp_path, capsys):
     """Case (b) for 3 check-split views (SfM on the frames within 6 of a reference): every peer is in the table.
-    About 2-4 minutes on 2 shared cores (SIFT, matching, the CLI)."""
+    About 1.5 minutes on 2 shared cores (SIFT, matching, the CLI)."""
     res = rd.main(["--data", str(hololens), "--split", "check", "--views", "3", "--cases", "b", "--sfm-window", "6",
                    "--cache", str(tmp_path / "cache"), "--json", str(tmp_path / "b.json")])
     out = capsys.readouterr().out
@@ -113,4 +113,4 @@ def test_case_b_builds_and_prints_every_peer(hololens, tmp_path, capsys):
     assert sfm["max_pose_change"] < 1e-4 and sfm["mean_track_length"] > 2 and sfm["points"] > 100
     m = res["cases"]["b"]["methods"]
     assert m["idnrefine"]["completeness"] > 0.9 > m["input"]["completeness"]
-    assert (tmp_path / "b.json").is_file() and len(list((tmp_path / "cache").rglob("previews/*.png"))) == 3
+    assert (tmp_path / "b.json").is_file() and len(list(Path(res["cases"]["b"]["previews"]).glob("*.png"))) == 3
