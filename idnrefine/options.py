@@ -162,7 +162,8 @@ class ConsistencyOptions:
         tau: relative depth tolerance of the multi-view check.
         rule: how the sources' votes combine: ``kth`` (the ``k``-th best agreement), ``mean``, ``any``.
         k: see ``rule``.
-        unobserved: geometric factor of a pixel that no source view can judge.
+        unobserved: geometric factor of a pixel that no source view can judge (0: no evidence is
+            no trust; :data:`COLMAP_CONSISTENCY` has the measurement).
         min_confidence: hybrid depth confidence below this becomes 0 and the pixel's depth is
             dropped (the solver fills it from confident neighbours); 0 keeps everything.
         judge_normals: also check normal directions against the sources' normals; False judges
@@ -175,7 +176,7 @@ class ConsistencyOptions:
     tau: float = 0.02
     rule: str = "kth"
     k: int = 2
-    unobserved: float = 1.0
+    unobserved: float = 0.0
     min_confidence: float = 0.0
     judge_normals: bool = True
     min_angle_deg: float = 1.0
@@ -191,8 +192,16 @@ class ConsistencyOptions:
         return self
 
 
-#: COLMAP input: 2 % tolerance, the second-best source must agree, and a pixel no source can judge
-#: keeps its input confidence (a missing source depth is a filtered hole, not a vote).
+#: COLMAP (and network) input: 2 % tolerance, the second-best source must agree, and a pixel that no
+#: source can judge gets confidence 0 (``unobserved=0``): evidence is agreement, not the absence of
+#: contradiction. A wrong far depth projects where no source has depth, so "nobody contradicts it"
+#: kept exactly the outliers. Chosen on hololens-000's tuning split (benchmarks/realdata.py,
+#: idnrefine Abs Rel / delta1, unobserved 1 -> 0): SGBM filtered 0.236 / 0.714 -> 0.129 / 0.834
+#: (own pixels 0.103 -> 0.084, filled 0.458 -> 0.234), SGBM speckled 0.225 / 0.722 -> 0.156 / 0.801;
+#: check split, SGBM filtered 1.126 / 0.451 -> 0.569 / 0.495. The demo scene's filtered maps lose a
+#: little (Abs Rel 0.0018 -> 0.0020). Sparse input skips the geometric term: unaffected.
+#: ``adaptive_tau`` was tried on the same frames and did not pay (0.236 -> 0.226 alone, 0.129 ->
+#: 0.142 with ``unobserved=0``).
 COLMAP_CONSISTENCY = ConsistencyOptions()
 
 #: MVS predictions (``idnrefine mvs``), chosen on hololens-000's tuning frames (docs/mvs.md):
@@ -208,7 +217,7 @@ COLMAP_CONSISTENCY = ConsistencyOptions()
 #:   rejected pixels at 0.01 instead of 0 gives Abs Rel 0.25 after the solver, against 0.08. The cut
 #:   is flat between 0.3 and 0.5 (0.2: 0.083, 0.3: 0.081, 0.4: 0.080, 0.5: 0.082).
 #: * ``judge_normals=False``: the neighbours' normals are fitted and noisy.
-MVS_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, unobserved=0.0, min_confidence=0.4, judge_normals=False)
+MVS_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, min_confidence=0.4, judge_normals=False)
 
 #: network (MVSNet-family) and OpenMVS depth: the input confidence is the network's probability
 #: (or OpenMVS's normalised confidence) times this geometric check. Not yet tuned on real network
