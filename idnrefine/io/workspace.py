@@ -187,28 +187,30 @@ class WorkspaceLayout:
             )
         )
 
+    @staticmethod
+    def _read_json(path: Path) -> dict | None:
+        """A JSON object the workspace wrote, or None (absent, unreadable or not an object)."""
+        try:
+            d = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError):
+            return None
+        return d if isinstance(d, dict) else None
+
     def read_depth_scale(self) -> float | None:
         """The PNG depth scale stated in ``maps/format.json``, or None (absent or unreadable)."""
         try:
-            return float(json.loads(self.format_note_path().read_text())["depth_scale"])
-        except (OSError, json.JSONDecodeError, KeyError, TypeError, ValueError):
+            return float((self._read_json(self.format_note_path()) or {})["depth_scale"])
+        except (KeyError, TypeError, ValueError):
             return None
 
     def read_manifest(self) -> dict | None:
-        """``manifest.json`` (what produced this workspace, :class:`RunManifest`), or None."""
-        try:
-            m = json.loads(self.manifest_path().read_text())
-        except (OSError, json.JSONDecodeError):
-            return None
-        return m if isinstance(m, dict) and m.get("tool") == "idnrefine" else None
+        """``manifest.json`` (what produced this workspace: ``pipeline.check_output``), or None."""
+        m = self._read_json(self.manifest_path())
+        return m if m is not None and m.get("tool") == "idnrefine" else None
 
     def read_summary(self) -> dict | None:
         """``summary.json`` as a dict, or None (absent or unreadable)."""
-        try:
-            s = json.loads(self.summary_path().read_text())
-        except (OSError, json.JSONDecodeError):
-            return None
-        return s if isinstance(s, dict) else None
+        return self._read_json(self.summary_path())
 
     def load_prediction(self, name: str) -> dict[str, np.ndarray] | None:
         """A cached ``mvs`` prediction (``depth``, ``normal``, ``confidence``, ...), or None."""

@@ -58,28 +58,32 @@ def load_predictor(
     elif not isinstance(options, MvsOptions):
         spec = str(options)
         options = MvsOptions(predictor="planesweep") if spec == "planesweep" else MvsOptions(weights=spec)
-    weights: str | Path | None = options.weights
-    if options.predictor == "planesweep":
-        return PlaneSweepPredictor()
+    weights = network_weights(options)
     if weights is None:
-        from idnrefine.mvs.network import default_weights
-
-        weights = default_weights()
-        if weights is None:
-            if options.predictor == "network":
-                raise IdnError("--predictor network: no checkpoint is shipped; pass --weights FILE")
-            return PlaneSweepPredictor()
+        return PlaneSweepPredictor()
     from idnrefine.mvs.network import NetworkPredictor
 
     return NetworkPredictor.from_checkpoint(weights, device=device, num_planes=num_planes)
 
 
-def predictor_name(options: MvsOptions) -> str:
-    """The name of the predictor :func:`load_predictor` would return, without loading it."""
+def network_weights(options: MvsOptions) -> str | Path | None:
+    """The checkpoint ``options`` select, or None for the plane sweep (the one rule of
+    :func:`load_predictor` and :func:`predictor_name`)."""
     if options.predictor == "planesweep":
-        return PlaneSweepPredictor.name
+        return None
     if options.weights is not None:
-        return "network"
+        return options.weights
     from idnrefine.mvs.network import default_weights
 
-    return "network" if default_weights() is not None else PlaneSweepPredictor.name
+    weights = default_weights()
+    if weights is None and options.predictor == "network":
+        raise IdnError("--predictor network: no checkpoint is shipped; pass --weights FILE")
+    return weights
+
+
+def predictor_name(options: MvsOptions) -> str:
+    """The name of the predictor :func:`load_predictor` would return, without loading it."""
+    try:
+        return PlaneSweepPredictor.name if network_weights(options) is None else "network"
+    except IdnError:  # --predictor network without a checkpoint: named as asked
+        return "network"
