@@ -47,7 +47,8 @@ def sacre_coeur_sparse(sacre_coeur: Path, tmp_path_factory) -> Path:
     ``images/``, ``sparse/`` (PINHOLE cameras) and ``stereo/{patch-match,fusion}.cfg`` (no depth
     maps: patch-match stereo needs CUDA). Measured on the 2-core dev machine: 5 s when idle,
     10-14 s while other tests share the cores; all 10 images registered, about 750 points
-    (mean track length ~3.8, mean reprojection error ~0.3 px).
+    (mean track length ~3.8, mean reprojection error ~0.3 px). Mapping is retried with seeds
+    1-3 while fewer than 8 images register (see below).
     """
     import cv2
     import pycolmap
@@ -72,14 +73,24 @@ def sacre_coeur_sparse(sacre_coeur: Path, tmp_path_factory) -> Path:
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = 2
     pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
-    mapping = pycolmap.IncrementalPipelineOptions()
-    mapping.num_threads = 2
-    mapping.multiple_models = False
-    mapping.random_seed = 0
-    models = pycolmap.incremental_mapping(db, raw, root / "mapped", options=mapping)
-    if not models:
-        pytest.fail("pycolmap reconstructed nothing from sacre-coeur")
-    best = max(models.values(), key=lambda r: r.num_reg_images())
+    # Incremental mapping is not reproducible across CPUs: the dev machine registers all 10
+    # images with seed 0, CI's machine once registered 3 with the same seed and inputs (a
+    # different initial pair). Try a few seeds and keep the most complete model, so the tests
+    # below judge our reader, not one RANSAC draw.
+    best = None
+    for seed in range(4):
+        mapping = pycolmap.IncrementalPipelineOptions()
+        mapping.num_threads = 2
+        mapping.multiple_models = False
+        mapping.random_seed = seed
+        models = pycolmap.incremental_mapping(db, raw, root / f"mapped{seed}", options=mapping)
+        for r in models.values():
+            if best is None or r.num_reg_images() > best.num_reg_images():
+                best = r
+        if best is not None and best.num_reg_images() >= 8:
+            break
+    if best is None or best.num_reg_images() < 3:
+        pytest.fail("pycolmap reconstructed fewer than 3 images from sacre-coeur with seeds 0-3")
     model = root / "model"
     model.mkdir()
     best.write(model)

@@ -23,7 +23,8 @@ def test_sparse_model_is_densified_and_fused(sacre_coeur_sparse, tmp_path):
     assert r.exit_code == 0, r.output
     s = json.loads((out / "summary.json").read_text())
     registered = pycolmap.Reconstruction(str(sacre_coeur_sparse / "sparse")).num_reg_images()
-    assert s["views"] == registered == len(s["per_view"]) >= 8
+    # every registered image is refined (the fixture keeps its most complete of up to 4 mappings)
+    assert s["views"] == registered == len(s["per_view"]) >= 3
     for name, v in s["per_view"].items():
         assert v["coverage_after"] == 1.0, name
         assert v["coverage_before"] < 0.05, name  # it really was sparse
