@@ -8,14 +8,19 @@ model with the known poses, ``stereo/{depth,normal}_maps/*.bin``, ``patch-match.
   speckle filter on, written as ``.geometric.bin`` with plane-fit normals;
 - (b) ``sparse``: pycolmap SIFT, sequential matching, triangulated with the known poses held fixed; no maps;
 - (c) ``mvs``: ``idnrefine mvs`` on the sparse workspace (its own plane-sweep prediction, then its solver);
-- (d) ``speckled``: SGBM without left-right check, speckle filter or uniqueness test, ``.photometric.bin``.
+- (d) ``speckled``: SGBM without left-right check, speckle filter or uniqueness test, ``.photometric.bin``;
+- (f) ``network``: case (c)'s plane-sweep prediction (depth, confidence) of the references and their source
+  views, every 4th pixel (1/4 resolution, as MVSNet writes ``depth_est``), written in the MVSNet layout by
+  ``idnrefine.io.mvsnet`` (full-size cams and images, ``pair.txt``); run with ``idnrefine refine`` and scored
+  at the image's resolution beside the field's probability + geometric filter (MVSNet_pytorch ``eval.py``).
 
 Each case runs the real CLI (``idnrefine colmap WS -o OUT --device cpu``, defaults otherwise; case (c)
-``idnrefine mvs``), reads ``OUT`` back with ``read_output_workspace`` and scores it with its peers on the same
-input maps and the same pixels: the input itself, nearest-valid fill, a confidence-normalised guided filter,
-the Fast Bilateral Solver (``../shared/tools/fbs.py``) and the paper-style single-scale solver.
+``idnrefine mvs``, case (f) ``idnrefine refine``), reads ``OUT`` back with ``read_output_workspace`` and scores
+it with its peers on the same input maps and the same pixels: the input itself, nearest-valid fill, a
+confidence-normalised guided filter, the Fast Bilateral Solver (``../shared/tools/fbs.py``) and the paper-style
+single-scale solver.
 
-    python benchmarks/realdata.py [--split check|tuning] [--cases a,b,c,d] [--views 12] [--cache DIR]
+    python benchmarks/realdata.py [--split check|tuning] [--cases a,b,c,d,f] [--views 12] [--cache DIR]
                                   [--json PATH] [--skip-mvs] [--rebuild] [--sfm-window 0]
 
 Split: ``tuning`` = the first three quarters of the sequence, ``check`` = the last quarter (the rule of
@@ -67,6 +72,7 @@ CASES = {
     "c": "idnrefine mvs",
     "d": "speckled (SGBM, unfiltered)",
     "e": "TUM frame, 30 % of its depth hidden in blobs (single view, no pose, no split; extra)",
+    "f": "network-style (plane-sweep depth + confidence in the MVSNet layout, 1/4 resolution)",
 }
 FRACTIONS = np.arange(1, 11) / 10.0  # sparsification: the most confident 10 %, 20 %, ..., 100 %
 
@@ -865,20 +871,22 @@ def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DATA))
     ap.add_argument("--split", choices=("check", "tuning"), default="check")
-    ap.add_argument("--cases", default="a,b,c,d",
-                    help="comma-separated: a stereo, b sparse, c mvs, d speckled; e: the TUM frame (extra)")
+    ap.add_argument("--cases", default="a,b,c,d,f",
+                    help="comma-separated: a stereo, b sparse, c mvs, d speckled, f network-style (MVSNet "
+                    "layout; reuses c's prediction); e: the TUM frame (extra)")
     ap.add_argument("--views", type=int, default=12, help="reference views per split")
     ap.add_argument("--cache", default=str(CACHE))
     ap.add_argument("--json", default=None, help="write every number here")
-    ap.add_argument("--skip-mvs", action="store_true", help="leave case (c) out (idnrefine mvs: a few s per view)")
+    ap.add_argument("--skip-mvs", action="store_true",
+                    help="leave cases (c) and (f) out (idnrefine mvs: a few s per view)")
     ap.add_argument("--rebuild", action="store_true", help="rebuild this split's inputs and rerun the CLI")
     ap.add_argument("--sfm-window", type=int, default=0,
                     help="SfM on the frames within this many of a reference only (quick runs; 0: the whole split)")
     args = ap.parse_args(argv)
-    cases = [c for c in args.cases.split(",") if c and not (c == "c" and args.skip_mvs)]
+    cases = [c for c in args.cases.split(",") if c and not (c in ("c", "f") and args.skip_mvs)]
     unknown = set(cases) - set(CASES)
     if unknown:
-        ap.error(f"unknown cases {sorted(unknown)}; choose from a,b,c,d,e")
+        ap.error(f"unknown cases {sorted(unknown)}; choose from a,b,c,d,e,f")
 
     seq = Recording.read(Path(args.data))
     frames = split_names(seq, args.split)
@@ -930,7 +938,12 @@ plane fits of the depth for the peers. AUSE and "conf half ratio" (mean Abs Rel 
 the other half; <= 0.5 means the confident half has at most half the error) rank the input by its own
 confidence (validity only for stereo: a flat curve, the no-information level) and idnrefine by
 stereo/confidence_maps. The single-scale solver is idnrefine.solver.solve(levels=1, anchor="initial") with
-validity as confidence. idnrefine s/view is the CLI's wall time (process start and reading the model included)."""
+validity as confidence. idnrefine s/view is the CLI's wall time (process start and reading the model included).
+Case (f): every method runs on the 1/4 maps as read_mvsnet reads them; each result is brought to the image's
+pixels by nearest upsampling (map pixel i is image pixel 4 i) and scored there. The probability filter is
+MVSNet_pytorch eval.py's filter_depth (confidence > 0.8, < 1 px and < 1 % against each pair.txt source, at
+least N of the 3 agreeing; the reference's own depth, not the average); the confidence is the plane sweep's,
+not a calibrated probability."""
 
 
 def _json(o):
@@ -995,6 +1008,8 @@ def run_case(
     c: str, seq: Recording, refs: list[str], base: Path, ws_b: Path, build: dict, rebuild: bool
 ) -> dict | None:
     """Build case ``c``'s workspace (cached), run the CLI on it, score it with its peers."""
+    if c == "f":
+        return network_case(seq, refs, base, ws_b, rebuild)
     folder = base.parents[2] / "tum-frame" / "e" if c == "e" else base / c
     folder.mkdir(parents=True, exist_ok=True)
     out = folder / "out"
@@ -1084,6 +1099,209 @@ def print_stereo(st: dict) -> None:
     f, u = st["refs_filtered"], st["refs_unfiltered"]
     print(f"\nmean: filtered {100 * np.mean(f['coverage']):.1f} % at Abs Rel {np.mean(f['abs_rel']):.3f}; unfiltered "
           f"{100 * np.mean(u['coverage']):.1f} % at {np.mean(u['abs_rel']):.3f}\n")
+
+
+# ============================================================ (f) network-style input, MVSNet layout
+
+
+#: the maps of case (f) are 1/4 of the image, as MVSNet and MVSNet_pytorch write ``depth_est``: depth pixel
+#: ``i`` lies on the ray through image pixel ``4 i`` (their ``K[:2] /= 4``), so they are the prediction's
+#: every 4th pixel (no averaging across edges)
+NET_STRIDE = 4
+#: the field's standard filter, MVSNet_pytorch's ``eval.py`` ``filter_depth`` (CasMVSNet's and PatchmatchNet's
+#: fusion are the same test): probability > 0.8, reprojection error < 1 px and relative depth difference < 0.01
+#: against a source view; kept where at least ``FILTER_VIEWS`` sources agree (eval.py: 3 of its 10 sources;
+#: here each reference has the 3 sources ``idnrefine mvs`` predicted it with, so 3 of 10 is 1 of 3; 2 and 3
+#: are scored too)
+FILTER_PROB, FILTER_PX, FILTER_REL, FILTER_VIEWS = 0.8, 1.0, 0.01, (1, 2, 3)
+
+
+def net_id(name: str) -> int:
+    """The MVSNet view id of a hololens frame: its number (``00008.png`` -> 8, written ``00000008``)."""
+    return int(Path(name).stem)
+
+
+def net_name(name: str) -> str:
+    return f"{net_id(name):08d}.png"
+
+
+def build_network(seq: Recording, mvs_out: Path, refs: list[str], ws: Path) -> dict:
+    """Case (f)'s input: ``idnrefine mvs``'s cached plane-sweep prediction (depth, confidence) of the references
+    and of the source views it predicted them with, at 1/4 resolution, written by ``idnrefine.io.mvsnet``.
+
+    ``write_mvsnet`` writes ``depth_est/``, ``confidence/``, ``pair.txt`` (each reference's sources are its
+    ``consistency_views``; a source's row: the references it serves, then their other sources) and cams at
+    the maps' size; the cams are then rewritten at the image's size (``K`` as given) and ``images/`` holds the
+    full-size frames (links), the layout MVSNet_pytorch and PatchmatchNet read (full-size cams and images,
+    1/4 maps), so the reader's rescaling (``K[:2] *= 1/4``) is what puts the maps back on their rays. The
+    confidence is the plane sweep's, not a calibrated probability (see the docs)."""
+    from idnrefine.io.mvsnet import cam_text, read_cam, write_mvsnet
+    from idnrefine.io.workspace import WorkspaceLayout
+    from idnrefine.records import View
+
+    summary = json.loads((mvs_out / "summary.json").read_text())
+    srcs = {r: list(summary["per_view"][r]["consistency_views"]) for r in refs}
+    names = list(dict.fromkeys(refs + [s for r in refs for s in srcs[r]]))
+    pairs: dict[str, list[str]] = {n: [] for n in names}
+    for r in refs:
+        pairs[r] += srcs[r]
+        for s in srcs[r]:
+            pairs[s] += [r] + [o for o in srcs[r] if o != s]
+    pairs = {n: [x for x in dict.fromkeys(p) if x != n] for n, p in pairs.items()}
+    lay = WorkspaceLayout(mvs_out)
+    s = NET_STRIDE
+    views = []
+    for n in names:
+        pred = lay.load_prediction(n)
+        if pred is None:
+            raise RuntimeError(f"case (f): no cached prediction of {n} in {mvs_out}")
+        depth, conf = pred["depth"][::s, ::s], np.clip(pred["confidence"][::s, ::s], 0, 1)
+        h, w = depth.shape
+        Ks = seq.K.copy()
+        Ks[:2] /= s
+        small = cv2.resize(seq.image(n), (w, h), interpolation=cv2.INTER_AREA)  # replaced by the full image below
+        views.append(View(name=net_name(n), image=small, K=Ks, cam_from_world=seq.cam_from_world[n], depth=depth,
+                          confidence=conf, meta={"view_id": net_id(n)}))
+    if ws.exists():
+        shutil.rmtree(ws)
+    write_mvsnet(views, ws, pairs={net_name(n): [net_name(x) for x in p] for n, p in pairs.items()})
+    for n in names:
+        i = net_id(n)
+        cam = ws / "cams" / f"{i:08d}_cam.txt"
+        T, _, line = read_cam(cam)
+        cam.write_text(cam_text(T, seq.K, line))
+        (ws / "images" / f"{i:08d}.jpg").unlink()
+    link_images(seq, names, ws / "images")
+    for n in names:
+        (ws / "images" / n).rename(ws / "images" / net_name(n))
+    info = {"views": len(names), "refs": len(refs), "stride": s, "map_size": [w, h], "image_size": list(seq.size()),
+            "sources": {r: srcs[r] for r in refs}}
+    (ws / "build.json").write_text(json.dumps(info, indent=1))
+    return info
+
+
+def _reproject(d_ref: np.ndarray, K_ref, T_ref, d_src: np.ndarray, K_src, T_src):
+    """MVSNet_pytorch's ``reproject_with_depth``: the reference pixels through their depth into the source,
+    the source's depth sampled there (bilinear), back into the reference: (depth, x, y) reprojected."""
+    h, w = d_ref.shape
+    x, y = np.meshgrid(np.arange(w), np.arange(h))
+    pix = np.stack([x.ravel(), y.ravel(), np.ones(h * w)])
+    xyz_ref = np.linalg.inv(K_ref) @ (pix * d_ref.ravel())
+    rel = T_src @ np.linalg.inv(T_ref)
+    xyz_src = rel[:3, :3] @ xyz_ref + rel[:3, 3:]
+    k = K_src @ xyz_src
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xs, ys = (k[0] / k[2]).reshape(h, w).astype(np.float32), (k[1] / k[2]).reshape(h, w).astype(np.float32)
+    sampled = cv2.remap(d_src.astype(np.float32), xs, ys, interpolation=cv2.INTER_LINEAR)
+    with np.errstate(divide="ignore", invalid="ignore"):  # pixels without depth give NaN: they fail the check
+        xyz_s = np.linalg.inv(K_src) @ (np.stack([xs.ravel(), ys.ravel(), np.ones(h * w)]) * sampled.ravel())
+        back = np.linalg.inv(rel)
+        xyz_r = back[:3, :3] @ xyz_s + back[:3, 3:]
+        k = K_ref @ xyz_r
+        xr, yr = (k[0] / k[2]).reshape(h, w), (k[1] / k[2]).reshape(h, w)
+    return xyz_r[2].reshape(h, w), xr, yr
+
+
+def geometric_votes(ref, sources) -> np.ndarray:
+    """How many source views pass MVSNet's check at each reference pixel (``check_geometric_consistency``)."""
+    h, w = ref.depth.shape
+    x, y = np.meshgrid(np.arange(w), np.arange(h))
+    votes = np.zeros((h, w), np.int32)
+    for src in sources:
+        dr, xr, yr = _reproject(ref.depth, ref.K, ref.cam_from_world, src.depth, src.K, src.cam_from_world)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ok = (np.hypot(xr - x, yr - y) < FILTER_PX) & (np.abs(dr - ref.depth) / ref.depth < FILTER_REL)
+        votes += np.nan_to_num(ok).astype(np.int32)
+    return votes
+
+
+def probability_filter(ref, votes: np.ndarray, min_views: int, prob: float = FILTER_PROB) -> np.ndarray:
+    """The reference's depth where its probability > ``prob`` and ``min_views`` sources agree (0 elsewhere)."""
+    conf = ref.confidence if ref.confidence is not None else np.ones_like(ref.depth)
+    keep = (conf > prob) & (votes >= min_views) & valid(ref.depth)
+    return np.where(keep, ref.depth, 0).astype(np.float32)
+
+
+def upsample(m: np.ndarray | None, size: tuple[int, int], stride: int = NET_STRIDE) -> np.ndarray | None:
+    """A 1/``stride`` map onto the image's pixels: image pixel ``x`` takes map pixel ``round(x / stride)``
+    (the network grid: map pixel ``i`` is image pixel ``stride i``); nearest, so holes stay holes."""
+    if m is None:
+        return None
+    w, h = size
+    ys = np.clip(np.rint(np.arange(h) / stride).astype(int), 0, m.shape[0] - 1)
+    xs = np.clip(np.rint(np.arange(w) / stride).astype(int), 0, m.shape[1] - 1)
+    return m[ys][:, xs]
+
+
+def score_network_view(seq: Recording, name: str, scene, refined, previews: Path | None) -> dict:
+    """Every method on one reference of case (f): run on the 1/4 maps as read (``read_mvsnet``), each result
+    brought to the image's pixels by :func:`upsample`, scored against the full-size sensor depth."""
+    v = scene.view(net_name(name))
+    by_name = {x.name: x for x in scene.views}
+    sources = [by_name[s] for s in v.meta["pair_sources"]]
+    image, gt, size = seq.image(name), seq.gt(name), seq.size()
+    m = gt_mask(gt)
+    gn = gt_normals_from_depth(np.where(m, gt, 0), seq.K)
+    own = valid(upsample(v.depth, size))
+    t0 = time.time()
+    votes = geometric_votes(v, sources)
+    t_votes = time.time() - t0
+    rows, depths = {}, {}
+
+    def add(label, fn, extra=0.0):
+        t0 = time.time()
+        d, n, c = fn()
+        seconds = time.time() - t0 + extra
+        d = upsample(d, size)
+        s = view_scores(d, gt, own, seq.K, normal=upsample(n, size), conf=upsample(c, size), gt_normal=gn)
+        s["seconds"] = seconds
+        rows[label], depths[label] = s, d
+
+    lo = valid(v.depth)
+    add("input (network depth)", lambda: (v.depth, None, v.confidence))
+    add("nearest fill of the network depth", lambda: (nearest_fill(v.depth), None, None))
+    for k in FILTER_VIEWS:
+        filt = probability_filter(v, votes, k)
+        add(f"prob > {FILTER_PROB} + geometric ≥ {k}/{len(sources)} (as is)", lambda f=filt: (f, None, None), t_votes)
+        add(f"prob > {FILTER_PROB} + geometric ≥ {k}/{len(sources)}, nearest-filled",
+            lambda f=filt: (nearest_fill(f), None, None), t_votes)
+    add("guided filter (conf-normalised)", lambda: (confidence_filter(v.image, v.depth, lo), None, None))
+    add("FBS", lambda: (fbs_fill(v.image, v.depth), None, None))
+    add("single-scale solver (paper-style)", lambda: (*single_scale(v.image, v.depth, v.K), None))
+    add("idnrefine", lambda: (refined.depth, refined.normal, refined.confidence))
+    rows["idnrefine"]["seconds"] = math.nan  # filled in from the CLI's wall time
+    if previews is not None:
+        strip = {"input": depths["input (network depth)"], "nearest fill": depths["nearest fill of the network depth"],
+                 "FBS": depths["FBS"], "idnrefine": depths["idnrefine"]}
+        write_preview(previews / f"{Path(name).stem}.png", image, gt, strip)
+    return rows
+
+
+def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuild: bool) -> dict:
+    """(f): case (c)'s prediction (run or reused) in the MVSNet layout, ``idnrefine refine`` on it, scored."""
+    from idnrefine.io.mvsnet import read_mvsnet
+
+    c_out = base / "c" / "out"
+    cached_run(c_out, ["mvs", str(ws_b), "-o", str(c_out), "--device", "cpu", *target_flags(refs)], refs, rebuild)
+    folder = base / "f"
+    ws, out = folder / "workspace", folder / "out"
+    if rebuild or not (ws / "build.json").is_file():
+        build_network(seq, c_out, refs, ws)
+    targets = [f"{net_id(n):08d}" for n in refs]
+    run = cached_run(out, ["refine", str(ws), "-o", str(out), "--device", "cpu", *target_flags(targets)], refs,
+                     rebuild)
+    scene = read_mvsnet(ws)
+    refined = read_refined(out, [net_name(n) for n in refs])
+    previews = folder / "previews"
+    per_view = {n: score_network_view(seq, n, scene, refined[net_name(n)], previews) for n in refs}
+    methods = {}
+    for label in next(iter(per_view.values())):
+        means = mean_scores([per_view[n][label] for n in refs])
+        if label == "idnrefine":
+            means["seconds"] = run["seconds_per_view"]
+        methods[label] = means
+    return {"views": refs, "methods": methods, "per_view": per_view, "run": run, "previews": str(previews),
+            "build": json.loads((ws / "build.json").read_text())}
 
 
 if __name__ == "__main__":

@@ -220,9 +220,17 @@ COLMAP_CONSISTENCY = ConsistencyOptions()
 MVS_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, min_confidence=0.4, judge_normals=False)
 
 #: network (MVSNet-family) and OpenMVS depth: the input confidence is the network's probability
-#: (or OpenMVS's normalised confidence) times this geometric check. Not yet tuned on real network
-#: output: COLMAP's preset, which the same multi-view reasoning applies to.
-NETWORK_CONSISTENCY = COLMAP_CONSISTENCY
+#: (or OpenMVS's normalised confidence) times this geometric check. Chosen on hololens-000's tuning
+#: split, case (f) of ``benchmarks/realdata.py`` (the plane sweep's depth and confidence in the
+#: MVSNet layout at 1/4 resolution, 3 ``pair.txt`` sources; ``benchmarks/tune_network.py``), idnrefine
+#: Abs Rel / delta1 at 100 % completeness: COLMAP's preset (tau 0.02, k 2, no cut) 0.199 / 0.865 ->
+#: 0.145 / 0.859. It is the field's fusion filter in soft form: 1 % relative depth difference (as
+#: MVSNet's ``filter_depth``), one source agreeing is enough (its 3 of 10 sources ~ 1 of 3), and a
+#: hybrid confidence under 0.8 is dropped (its probability threshold), the solver filling from what
+#: passes. The optimum is sharp (tuning Abs Rel: cut 0.7 0.182, 0.9 0.155; tau 0.005 0.147, 0.02
+#: 0.185; k 2 0.153 with delta1 0.809; no cut 0.233), so it is fitted to this input and not a law;
+#: OpenMVS input shares it unmeasured. ``judge_normals`` stays on (MVSNet-family input has no normals).
+NETWORK_CONSISTENCY = ConsistencyOptions(tau=0.01, k=1, min_confidence=0.8)
 
 
 # ------------------------------------------------------------------------------------ the runner

@@ -114,3 +114,64 @@ def test_case_b_builds_and_prints_every_peer(hololens, tmp_path, capsys):
     m = res["cases"]["b"]["methods"]
     assert m["idnrefine"]["completeness"] > 0.9 > m["input"]["completeness"]
     assert (tmp_path / "b.json").is_file() and len(list(Path(res["cases"]["b"]["previews"]).glob("*.png"))) == 3
+
+
+def test_upsample_puts_map_pixels_on_their_image_pixels():
+    """Map pixel i is image pixel 4 i (the network grid): image pixel x takes map pixel round(x / 4)."""
+    m = np.arange(12, dtype=np.float32).reshape(3, 4)
+    up = rd.upsample(m, (16, 12))
+    assert up.shape == (12, 16)
+    assert up[0, 0] == m[0, 0] and up[4, 8] == m[1, 2] and up[8, 12] == m[2, 3]
+    assert up[0, 1] == m[0, 0] and up[0, 2] == m[0, 0] and up[0, 3] == m[0, 1]  # round(2 / 4) = 0, round(3 / 4) = 1
+    assert up[11, 15] == m[2, 3]  # clipped at the map's edge
+    assert rd.upsample(None, (16, 12)) is None
+
+
+@pytest.mark.realdata
+def test_case_f_builder_writes_the_mvsnet_layout_its_reader_rescales(hololens, tmp_path):
+    """Case (f)'s builder on 2 references (1 source each), fed the sensor depth as a stand-in prediction: the
+    folder is the MVSNet layout (full-size cams and images, 1/4 maps, pair.txt) and reads back with K[:2] / 4,
+    the maps on their rays (a few seconds: no SfM, no plane sweep)."""
+    from idnrefine.io.mvsnet import read_cam, read_mvsnet
+    from idnrefine.io.workspace import WorkspaceLayout
+
+    seq = rd.Recording.read(hololens)
+    refs, srcs = [seq.names[20], seq.names[40]], {seq.names[20]: [seq.names[23]], seq.names[40]: [seq.names[43]]}
+    mvs_out = tmp_path / "c_out"
+    lay = WorkspaceLayout(mvs_out)
+    preds = {}
+    for n in refs + [s for r in refs for s in srcs[r]]:
+        gt = seq.gt(n)
+        depth = np.where(rd.gt_mask(gt), gt, 0).astype(np.float32)
+        conf = np.where(depth > 0, 0.9, 0.0).astype(np.float32)
+        conf[:40] = 0.5  # below the filter's 0.8
+        p = lay.prediction_path(n)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        np.savez(p, depth=depth, confidence=conf)
+        preds[n] = (depth, conf)
+    (mvs_out / "summary.json").write_text(
+        __import__("json").dumps({"per_view": {r: {"consistency_views": srcs[r]} for r in refs}}))
+    ws = tmp_path / "f"
+    info = rd.build_network(seq, mvs_out, refs, ws)
+    w, h = seq.size()
+    assert info["views"] == 4 and info["map_size"] == [w // 4, h // 4]
+    T, K, line = read_cam(ws / "cams" / f"{rd.net_id(refs[0]):08d}_cam.txt")
+    assert np.allclose(K, seq.K) and np.allclose(T, seq.cam_from_world[refs[0]]) and len(line) == 4
+    assert (ws / "images" / rd.net_name(refs[0])).is_file()
+    scene = read_mvsnet(ws)
+    assert len(scene.views) == 4
+    v = scene.view(rd.net_name(refs[0]))
+    assert v.meta["pair_sources"] == [rd.net_name(srcs[refs[0]][0])] and v.meta["image_size"] == [w, h]
+    Ks = seq.K.copy()
+    Ks[:2] /= 4
+    assert np.allclose(v.K, Ks) and v.image.shape == (h // 4, w // 4, 3)
+    assert np.array_equal(v.depth, preds[refs[0]][0][::4, ::4])
+    assert np.allclose(v.confidence, preds[refs[0]][1][::4, ::4])
+    # MVSNet's check: a view against itself passes everywhere it has depth; against its neighbour (sensor noise,
+    # pose error) on a good part of it
+    ok = rd.valid(v.depth)
+    assert (rd.geometric_votes(v, [v])[ok] == 1).mean() > 0.99
+    votes = rd.geometric_votes(v, [scene.view(rd.net_name(srcs[refs[0]][0]))])
+    assert votes[ok].mean() > 0.15
+    kept = rd.probability_filter(v, votes, 1)
+    assert (kept[: 40 // 4] == 0).all() and (kept > 0).sum() > 0.2 * ok.sum()
