@@ -799,6 +799,7 @@ def score_view(seq: Recording, name: str, inp: CaseInput, refined, previews: Pat
     own = valid(inp.depth)
     conf_in = inp.confidence if inp.confidence is not None else own.astype(np.float32)
     rows, depths = {}, {}
+    kept: dict[str, np.ndarray] = {}
 
     def add(label, fn):
         t0 = time.time()
@@ -810,14 +811,23 @@ def score_view(seq: Recording, name: str, inp: CaseInput, refined, previews: Pat
 
     add("input", lambda: (inp.depth, inp.normal, conf_in))
     add("nearest fill", lambda: (nearest_fill(inp.depth), None, None))
-    add("guided filter (conf-normalised)", lambda: (confidence_filter(image, inp.depth, own), None, None))
+    add("guided filter (conf-normalised)", lambda: _kept(kept, "gf", confidence_filter(image, inp.depth, own)))
+    # the incomplete peers completed the way a user would (nearest fill), to compare at 100 %
+    add("guided filter, nearest-filled", lambda: (nearest_fill(kept["gf"]), None, None))
     add("FBS", lambda: (fbs_fill(image, inp.depth), None, None))
-    add("single-scale solver (paper-style)", lambda: (*single_scale(image, inp.depth, K), None))
+    add("single-scale solver (paper-style)", lambda: _kept(kept, "ss", *single_scale(image, inp.depth, K)))
+    add("single-scale solver, nearest-filled", lambda: (nearest_fill(kept["ss"]), None, None))
     add("idnrefine", lambda: (refined.depth, refined.normal, refined.confidence))
     rows["idnrefine"]["seconds"] = math.nan  # filled in from the CLI's wall time
     if previews is not None:
         write_preview(previews / f"{Path(name).stem}.png", image, gt, depths)
     return rows
+
+
+def _kept(store: dict, key: str, depth: np.ndarray, normal: np.ndarray | None = None) -> tuple:
+    """``(depth, normal, None)`` with the depth kept under ``key`` for a later row that completes it."""
+    store[key] = depth
+    return depth, normal, None
 
 
 def write_preview(path: Path, image, gt, depths: dict) -> None:
@@ -1265,9 +1275,12 @@ def score_network_view(seq: Recording, name: str, scene, refined, previews: Path
         add(f"prob > {FILTER_PROB} + geometric ≥ {k}/{len(sources)} (as is)", lambda f=filt: (f, None, None), t_votes)
         add(f"prob > {FILTER_PROB} + geometric ≥ {k}/{len(sources)}, nearest-filled",
             lambda f=filt: (nearest_fill(f), None, None), t_votes)
-    add("guided filter (conf-normalised)", lambda: (confidence_filter(v.image, v.depth, lo), None, None))
+    kept: dict[str, np.ndarray] = {}
+    add("guided filter (conf-normalised)", lambda: _kept(kept, "gf", confidence_filter(v.image, v.depth, lo)))
+    add("guided filter, nearest-filled", lambda: (nearest_fill(kept["gf"]), None, None))
     add("FBS", lambda: (fbs_fill(v.image, v.depth), None, None))
-    add("single-scale solver (paper-style)", lambda: (*single_scale(v.image, v.depth, v.K), None))
+    add("single-scale solver (paper-style)", lambda: _kept(kept, "ss", *single_scale(v.image, v.depth, v.K)))
+    add("single-scale solver, nearest-filled", lambda: (nearest_fill(kept["ss"]), None, None))
     add("idnrefine", lambda: (refined.depth, refined.normal, refined.confidence))
     rows["idnrefine"]["seconds"] = math.nan  # filled in from the CLI's wall time
     if previews is not None:
