@@ -4,6 +4,7 @@ Usage::
 
     python benchmarks/solver.py [--device cpu|cuda] [--sizes 640x480,2048x2048] [--impls fast,stacked,torch]
     python benchmarks/solver.py --large [--large-size 6000x4000] [--max-memory 4e9]
+    python benchmarks/solver.py --whole [--whole-cases 640x480:dense,2048x2048:dense,2048x2048:sparse] [--repeat 3]
 
 Each (size, implementation) runs in its own process so that peak memory (max RSS minus the
 process's RSS once inputs exist and the kernels are loaded, on CPU; the CUDA allocator's peak on
@@ -18,6 +19,12 @@ single-level solve (k = 3, 12 for the fast kernels; best of 2, 3 runs), so one-o
 
 The bandwidth floor of an iteration is the bytes a fused iteration must move (every map read
 once and written once per step) divided by this machine's copy bandwidth (a large numpy copy).
+``--whole`` (issue 16): the whole default ``solve()`` (pyramid, plane-fit normals, upsampling),
+normals estimated, per stage: time and resident memory (``/proc/self/status`` VmRSS at the
+stage's start and its VmHWM peak, reset per stage through ``/proc/self/clear_refs``), over the
+process's baseline (inputs built, numba warmed on a 64x64 solve); a fresh process per case, best of
+``--repeat`` fresh processes for time; timings as a ratio to the copy floor of the output maps
+measured in the same process. Plus the first call in a fresh process (cache warm, no warm-up).
 ``--large`` solves one 24-megapixel view with ``solver.tiling.solve_tiled`` under a memory cap.
 """
 
@@ -148,6 +155,212 @@ def child_large(h: int, w: int, max_memory: float) -> dict:
             "filled": float((res.depth > 0).mean())}
 
 
+def _status_mb(key: str) -> float:
+    """``VmRSS`` / ``VmHWM`` of this process in MB (resident memory: sees numpy's and torch's buffers)."""
+    for line in open("/proc/self/status"):
+        if line.startswith(key + ":"):
+            return int(line.split()[1]) / 1024
+    raise KeyError(key)
+
+
+def _trim() -> None:
+    """Returns freed heap pages to the OS (glibc ``malloc_trim``), so that building the inputs does
+    not leave slack in the baseline that the solve would reuse unseen."""
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except OSError:  # not glibc: the baseline may then hide some reuse
+        pass
+
+
+def _reset_peak() -> None:
+    """VmHWM := VmRSS (Linux >= 4.0), so that the next peak is that of the next stage alone."""
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+
+
+#: the stages of ``solve_torch`` the ``--whole`` table splits the solve into (module, function, label)
+WHOLE_STAGES = [
+    ("idnrefine.solver.solve", "_clean", "clean inputs"),
+    ("idnrefine.solver.solve", "_initial_normals", "affinity + plane-fit normals"),
+    ("idnrefine.solver.solve", "want_coarser", "pyramid: want coarser?"),
+    ("idnrefine.solver.fast", "downsample_numba", "pyramid: downsample"),
+    ("idnrefine.solver.solve", "take_prior", "upsample prior + take"),
+    ("idnrefine.solver.solve", "_solve_level", "solve level (10 iterations)"),
+]
+
+
+class _Meter:
+    """Wraps the stage functions: per stage (label x level size) calls, seconds, RSS at entry and
+    peak RSS during it, both over ``base``; ``peak`` is the whole run's."""
+
+    def __init__(self, base: float) -> None:
+        self.base = base
+        self.rows: dict[str, dict] = {}
+        self.peak = 0.0
+        self.patched: list = []
+
+    def _size(self, args: tuple) -> str:
+        import torch
+
+        for a in args:
+            if isinstance(a, torch.Tensor) and a.dim() == 4:
+                return f"{a.shape[-1]}x{a.shape[-2]}"
+        return "?"
+
+    def wrap(self) -> None:
+        import importlib
+
+        for mod_name, attr, label in WHOLE_STAGES:
+            mod = importlib.import_module(mod_name)
+            fn = getattr(mod, attr, None)
+            if fn is None:
+                continue
+            self.patched.append((mod, attr, fn))
+            setattr(mod, attr, self._wrapped(fn, label))
+
+    def _wrapped(self, fn, label: str):
+        def run(*a, **k):
+            self.peak = max(self.peak, _status_mb("VmHWM") - self.base)
+            _reset_peak()
+            rss0 = _status_mb("VmRSS")
+            t = time.perf_counter()
+            out = fn(*a, **k)
+            dt = time.perf_counter() - t
+            hwm = _status_mb("VmHWM")
+            self.peak = max(self.peak, hwm - self.base)
+            key = f"{label} @ {self._size(a)}"
+            r = self.rows.setdefault(key, {"stage": key, "calls": 0, "s": 0.0, "rss_in_mb": rss0 - self.base,
+                                           "peak_mb": 0.0, "peak_in_stage_mb": 0.0})
+            r["calls"] += 1
+            r["s"] += dt
+            r["peak_mb"] = max(r["peak_mb"], hwm - self.base)
+            r["peak_in_stage_mb"] = max(r["peak_in_stage_mb"], hwm - rss0)
+            return out
+
+        return run
+
+    def unwrap(self) -> None:
+        for mod, attr, fn in self.patched:
+            setattr(mod, attr, fn)
+        self.patched = []
+
+
+def _copy_floor_s(nbytes: int) -> float:
+    """Best of 7 numpy copies of ``nbytes``: the time of writing the outputs once (same process)."""
+    import numpy as np
+
+    a = np.ones(nbytes // 4, np.float32)
+    b = np.empty_like(a)
+    best = 1e9
+    for _ in range(7):
+        t = time.perf_counter()
+        np.copyto(b, a)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def child_whole(h: int, w: int, kind: str, stages: bool) -> dict:
+    """One whole default ``solve()`` (normals estimated) on dense or 0.5 %-sparse input, torch CPU."""
+    import torch
+
+    from idnrefine.solver import solve
+
+    torch.set_grad_enabled(False)
+    depth, _, image, K, conf, sparse = _scene(h, w, "cpu")
+    if kind == "sparse":
+        depth, conf = depth * sparse, sparse
+    del sparse
+    # numba's kernels loaded (from its cache) on a small input first, so their code is in the baseline
+    s = 64
+    solve(depth[..., :s, :s].clone(), None, image[..., :s, :s].clone(), K, conf[..., :s, :s].clone())
+    floor = _copy_floor_s(6 * h * w * 4)  # depth, normal (3), two confidences: float32
+    _trim()
+    base = _status_mb("VmRSS")
+    meter = _Meter(base)
+    if stages:
+        meter.wrap()
+    _reset_peak()
+    t, cpu = time.perf_counter(), time.process_time()
+    res = solve(depth, None, image, K, conf)
+    secs, cpu = time.perf_counter() - t, time.process_time() - cpu
+    peak = max(meter.peak, _status_mb("VmHWM") - base)
+    meter.unwrap()
+    return {"size": f"{w}x{h}", "kind": kind, "seconds": secs, "cpu_s": cpu, "peak_mb": peak, "floor_s": floor,
+            "levels": res.levels, "coverage": float((res.depth > 0).float().mean()),
+            "stages": list(meter.rows.values()), "stages_s": sum(r["s"] for r in meter.rows.values())}
+
+
+def child_first(h: int, w: int) -> dict:
+    """The first ``solve()`` in a fresh process without warm-up (numba's cache warm) against the second."""
+    t = time.perf_counter()
+    import torch
+
+    from idnrefine.solver import solve
+
+    import_s = time.perf_counter() - t
+    torch.set_grad_enabled(False)
+    depth, _, image, K, conf, _ = _scene(h, w, "cpu")
+    _trim()
+    base = _status_mb("VmRSS")
+    _reset_peak()
+    t = time.perf_counter()
+    solve(depth, None, image, K, conf)
+    first_s = time.perf_counter() - t
+    first_mb = _status_mb("VmHWM") - base
+    rss1 = _status_mb("VmRSS")
+    _reset_peak()
+    t = time.perf_counter()
+    solve(depth, None, image, K, conf)
+    second_s = time.perf_counter() - t
+    second_mb = _status_mb("VmHWM") - rss1
+    return {"size": f"{w}x{h}", "import_s": import_s, "first_s": first_s, "second_s": second_s,
+            "first_peak_mb": first_mb, "second_peak_mb": second_mb, "kept_after_first_mb": rss1 - base}
+
+
+def whole_report(cases: list[str], repeat: int) -> None:
+    """Prints the ``--whole`` tables (markdown) and their targets."""
+    targets = {("2048x2048", "dense"): (0.8, 200), ("2048x2048", "sparse"): (1.2, 300),
+               ("640x480", "dense"): (None, 50)}
+    print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start; best of {repeat} fresh processes")
+    print()
+    print("| input | levels | time s (target) | CPU s (2 threads) | x copy floor of outputs | peak MB over baseline (target) |")
+    print("|---|---|---|---|---|---|")
+    staged = []
+    for case in cases:
+        size, kind = case.split(":")
+        runs = [_run_child(["--child-whole", size, "--kind", kind]) for _ in range(repeat)]
+        best = min(runs, key=lambda r: r["seconds"] / r["floor_s"])
+        ts, mb = targets.get((size, kind), (None, None))
+        tt = f" (≤ {ts})" if ts else ""
+        tm = f" (≤ {mb})" if mb else ""
+        peak = min(r["peak_mb"] for r in runs)
+        cpu = min(r["cpu_s"] for r in runs)
+        print(f"| {size} {kind} | {best['levels']} | {best['seconds']:.2f}{tt} | {cpu:.2f} | {best['seconds'] / best['floor_s']:.0f} "
+              f"| {peak:.0f}{tm} |")
+        staged.append(_run_child(["--child-whole", size, "--kind", kind, "--stages"]))
+    for r in staged:
+        print()
+        print(f"{r['size']} {r['kind']}: {r['seconds']:.2f} s ({r['levels']} levels), peak {r['peak_mb']:.0f} MB "
+              f"over baseline; per stage (MB over baseline; 'in stage' = its own peak over its entry):")
+        print()
+        print("| stage @ level size | calls | s | RSS at entry MB | peak MB | in stage MB |")
+        print("|---|---|---|---|---|---|")
+        for s in r["stages"]:
+            print(f"| {s['stage']} | {s['calls']} | {s['s']:.3f} | {s['rss_in_mb']:.0f} | {s['peak_mb']:.0f} | "
+                  f"{s['peak_in_stage_mb']:.0f} |")
+        print(f"| rest (output, between stages) | | {r['seconds'] - r['stages_s']:.3f} | | | |")
+    first = [_run_child(["--child-first", "640x480"]) for _ in range(repeat)]
+    f = min(first, key=lambda r: r["first_s"] - r["second_s"])
+    print()
+    print("First call in a fresh process, numba cache warm (640x480 dense, no warm-up): "
+          f"import {f['import_s']:.2f} s; first solve {f['first_s']:.2f} s vs second {f['second_s']:.2f} s "
+          f"(extra {f['first_s'] - f['second_s']:.2f} s, target ≤ 2); peak {f['first_peak_mb']:.0f} MB vs "
+          f"{f['second_peak_mb']:.0f} MB (extra {f['first_peak_mb'] - f['second_peak_mb']:.0f} MB, target ≤ 60; "
+          f"kept after the first call {f['kept_after_first_mb']:.0f} MB)")
+
+
 def bandwidth_gbs() -> float:
     """Copy bandwidth of this machine: bytes read + written by a 512 MB numpy copy, best of 5."""
     import numpy as np
@@ -193,6 +406,13 @@ def main() -> None:
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--impl", default="fast", help=argparse.SUPPRESS)
     ap.add_argument("--child-large", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--whole", action="store_true", help="only the whole default solve, per stage (issue 16)")
+    ap.add_argument("--whole-cases", default="640x480:dense,2048x2048:dense,2048x2048:sparse")
+    ap.add_argument("--repeat", type=int, default=3, help="fresh processes per --whole case (best time)")
+    ap.add_argument("--child-whole", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--child-first", default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--kind", default="dense", help=argparse.SUPPRESS)
+    ap.add_argument("--stages", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
         w, h = map(int, args.child.split("x"))
@@ -201,6 +421,17 @@ def main() -> None:
     if args.child_large:
         w, h = map(int, args.child_large.split("x"))
         print(json.dumps(child_large(h, w, args.max_memory)))
+        return
+    if args.child_whole:
+        w, h = map(int, args.child_whole.split("x"))
+        print(json.dumps(child_whole(h, w, args.kind, args.stages)))
+        return
+    if args.child_first:
+        w, h = map(int, args.child_first.split("x"))
+        print(json.dumps(child_first(h, w)))
+        return
+    if args.whole:
+        whole_report(args.whole_cases.split(","), args.repeat)
         return
     if args.large:
         r = _run_child(["--child-large", args.large_size, "--max-memory", str(args.max_memory)])

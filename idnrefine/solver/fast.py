@@ -501,9 +501,16 @@ def _upsample_kernel(
     out_n,
     out_cd,
     out_cn,
+    merge,
+    prior_weight,
 ):
     """``pyramid.upsample_prior`` per fine pixel: its four nearest coarse pixels' planes, weighted by
     bilinear position, colour and confidence.
+
+    ``merge=True`` is ``solve.take_prior`` too, in place: ``out_*`` hold the fine level's state and
+    a pixel takes the prior (confidence x ``prior_weight``) by its rule, so no full-size prior
+    maps exist (4 maps less at the finest level). The prior is rounded to the maps' dtype before
+    the rule, as the torch path stores it.
 
     The coarse row of a tap depends on the fine row only, its column on the fine column only:
     ``ixs[ox]`` (unsigned, clamped) and ``wxs[ox]`` (bilinear weight, 0 outside) are tabulated
@@ -581,11 +588,18 @@ def _upsample_kernel(
                     s2[x] += wpos * c_n * gz
                     den_n[x] += wpos * c_n
                     wsum[x] += wpos
+        # the prior in the maps' dtype (rounded as the torch path stores it), and prior_weight too
+        pd = np.empty(wf, out_d.dtype)
+        pn = np.empty((3, wf), out_d.dtype)
+        pcd = np.empty(wf, out_d.dtype)
+        pcn = np.empty(wf, out_d.dtype)
+        pw = np.empty(1, out_d.dtype)
+        pw[0] = prior_weight
         for x in range(wf):
             dd = den_d[x]
             dn = den_n[x]
             ws = wsum[x]
-            out_d[y, x] = num_d[x] / (dd if dd > 0.0 else 1.0) if dd > 0.0 else 0.0
+            pd[x] = num_d[x] / (dd if dd > 0.0 else 1.0) if dd > 0.0 else 0.0
             r = 1.0 / (dn if dn > 0.0 else 1.0)
             n0 = s0[x] * r if dn > 0.0 else 0.0
             n1 = s1[x] * r if dn > 0.0 else 0.0
@@ -593,16 +607,42 @@ def _upsample_kernel(
             nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
             good = nn > 1e-6
             inv = 1.0 / (nn if good else 1.0)
-            out_n[0, y, x] = n0 * inv if good else 0.0
-            out_n[1, y, x] = n1 * inv if good else 0.0
-            out_n[2, y, x] = n2 * inv if good else -1.0
+            pn[0, x] = n0 * inv if good else 0.0
+            pn[1, x] = n1 * inv if good else 0.0
+            pn[2, x] = n2 * inv if good else -1.0
             rw = 1.0 / (ws if ws > 0.0 else 1.0)
-            out_cd[y, x] = dd * rw if ws > 0.0 else 0.0
-            out_cn[y, x] = dn * rw if (good and ws > 0.0) else 0.0
+            pcd[x] = dd * rw if ws > 0.0 else 0.0
+            pcn[x] = dn * rw if (good and ws > 0.0) else 0.0
+        if not merge:
+            for x in range(wf):
+                out_d[y, x] = pd[x]
+                out_n[0, y, x] = pn[0, x]
+                out_n[1, y, x] = pn[1, x]
+                out_n[2, y, x] = pn[2, x]
+                out_cd[y, x] = pcd[x]
+                out_cn[y, x] = pcn[x]
+        else:
+            for x in range(wf):  # solve.take_prior's rule, pixel by pixel
+                ud = pd[x]
+                ucd = pw[0] * pcd[x]
+                ucn = pw[0] * pcn[x]
+                take = (ud > 0) & ((ucd > out_cd[y, x]) | (out_d[y, x] <= 0))
+                if take:
+                    out_d[y, x] = ud
+                    out_cd[y, x] = ucd
+                if (ud > 0) & ((ucn > out_cn[y, x]) | (out_d[y, x] <= 0)):
+                    out_n[0, y, x] = pn[0, x]
+                    out_n[1, y, x] = pn[1, x]
+                    out_n[2, y, x] = pn[2, x]
+                    out_cn[y, x] = ucn
 
 
-def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
-    """``pyramid.downsample`` of one view: 2x2 blocks (odd sizes: the missing pixels weigh 0)."""
+def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg, normals):
+    """``pyramid.downsample`` of one view: 2x2 blocks (odd sizes: the missing pixels weigh 0).
+
+    ``normals=False`` pools depth, its confidence and the image only (``n``, ``cn``, ``on``,
+    ``ocn`` are not read or written: where normals are estimated per level they are not needed).
+    """
     h, w = d.shape
     nch = img.shape[0]
     h2, w2 = od.shape
@@ -628,13 +668,14 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
                     sd += wd * np.float64(d[yy, xx])
                     scd += wd * c_d
                     swd += wd
-                    c_n = np.float64(cn[yy, xx])
-                    wn = (c_n * c_n) * (c_n * c_n) if four else c_n**sharpness
-                    n0 += wn * np.float64(n[0, yy, xx])
-                    n1 += wn * np.float64(n[1, yy, xx])
-                    n2 += wn * np.float64(n[2, yy, xx])
-                    scn += wn * c_n
-                    swn += wn
+                    if normals:
+                        c_n = np.float64(cn[yy, xx])
+                        wn = (c_n * c_n) * (c_n * c_n) if four else c_n**sharpness
+                        n0 += wn * np.float64(n[0, yy, xx])
+                        n1 += wn * np.float64(n[1, yy, xx])
+                        n2 += wn * np.float64(n[2, yy, xx])
+                        scn += wn * c_n
+                        swn += wn
                     cnt += 1.0
                     for c in range(nch):
                         oimg[c, y2, x2] += img[c, yy, xx]
@@ -642,6 +683,8 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg):
                 oimg[c, y2, x2] /= cnt
             od[y2, x2] = sd / swd if swd > 0.0 else 0.0
             ocd[y2, x2] = scd / swd if swd > 0.0 else 0.0
+            if not normals:
+                continue
             if swn > 0.0:
                 n0 /= swn
                 n1 /= swn
@@ -754,7 +797,10 @@ def _stack(items: list, device) -> tuple[Tensor, ...]:
     (``(H, W)`` outputs get ``C = 1``)."""
     out = []
     for j in range(len(items[0])):
-        t = torch.stack([torch.from_numpy(it[j]) for it in items])
+        if len(items) == 1:  # a batch of one shares the kernel's buffer: no copy
+            t = torch.from_numpy(items[0][j])[None]
+        else:
+            t = torch.stack([torch.from_numpy(it[j]) for it in items])
         out.append((t[:, None] if t.dim() == 3 else t).to(device))
     return tuple(out)
 
@@ -785,7 +831,9 @@ def normals_from_depth_numba(
     for i in range(depth.shape[0]):
         d = _item(depth[:, 0], i, np_dtype)
         aff = compact_affinity(_item(image, i, np_dtype), offsets, sigma_spatial, sigma_color, dtype=np_dtype)
-        wt = np.where(d > 0, _item(weight[:, 0], i, np_dtype), 0).astype(np_dtype)
+        wt = _item(weight[:, 0], i, np_dtype)
+        if np.any(wt[d <= 0]):  # a weight where there is no depth (solve's inputs never have one)
+            wt = np.where(d > 0, wt, 0).astype(np_dtype)
         n = np.zeros((3,) + d.shape, np_dtype)
         n[2] = -1.0  # the fallback where the fit is singular
         sup = np.zeros_like(d)
@@ -835,8 +883,13 @@ def solve_level_numba(
     anchor: str,
     decay: float,
     affinity: Tensor | None = None,
+    own: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the numba kernels (CPU, no gradient). Same arguments, same results.
+
+    ``own=True`` (``anchor="current"`` only): the caller hands over ``depth``, ``normal`` and the
+    confidences, which become the level's state and are overwritten (4 maps fewer); else they
+    are copied.
 
     Args:
         depth, conf_d, conf_n: ``(B, 1, H, W)``; normal, image ``(B, 3, H, W)``; K ``(B, 3, 3)``;
@@ -855,10 +908,14 @@ def solve_level_numba(
         def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
-        d = arr(depth[:, 0]).copy()
-        cd = arr(conf_d[:, 0]).copy()
-        n = arr(normal).copy()
-        cn = arr(conf_n[:, 0]).copy()
+        views = _writable_views((depth, normal, conf_d, conf_n), np_dtype) if own and anchor == "current" else None
+        if views is not None:
+            d, n, cd, cn = views[i]
+        else:
+            d = arr(depth[:, 0]).copy()
+            cd = arr(conf_d[:, 0]).copy()
+            n = arr(normal).copy()
+            cn = arr(conf_n[:, 0]).copy()
         if isinstance(affinity, CompactAffinity):
             if tuple(int(o) for o in offsets) != affinity.offsets:
                 raise ValueError(f"affinity made for offsets {affinity.offsets}, not {tuple(offsets)}")
@@ -932,26 +989,9 @@ def solve_level_numba(
     return d_t, n_t, cd_t, cn_t
 
 
-def upsample_prior_numba(
-    depth_c: Tensor,
-    normal_c: Tensor,
-    conf_d_c: Tensor,
-    conf_n_c: Tensor,
-    image_c: Tensor,
-    K_c: Tensor,
-    image_f: Tensor,
-    K_f: Tensor,
-    sigma_color: float,
-    max_color_exponent: float,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """:func:`idnrefine.solver.pyramid.upsample_prior` in one pass (CPU, no gradient); same arguments."""
-    _require_numba()
-    np_dtype = _np_dtype(depth_c)
-    kc, kf = torch.linalg.inv(K_c.double()), torch.linalg.inv(K_f.double())
-    hf, wf = image_f.shape[-2:]
-    wc = depth_c.shape[-1]
-    # per fine column x and tap ox: the coarse column (clamped, unsigned so numba's indexing has
-    # no negative-index branch) and its bilinear weight (0 outside the coarse image)
+def _upsample_columns(wf: int, wc: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per fine column x and tap ox: the coarse column (clamped, unsigned so numba's indexing has
+    no negative-index branch) and its bilinear weight (0 outside the coarse image); ``(2, wf)`` each."""
     x = np.arange(wf)
     uc = (x - 0.5) / 2
     ixs = np.empty((2, wf), np.uint64)
@@ -960,16 +1000,29 @@ def upsample_prior_numba(
         ix = np.floor(uc).astype(np.int64) + ox
         wxs[ox] = np.where((ix >= 0) & (ix < wc), 1.0 - np.abs(uc - ix), 0.0)
         ixs[ox] = np.clip(ix, 0, wc - 1)
-    outs = []
+    return ixs, wxs
+
+
+def _upsample_launch(
+    prior: tuple,
+    image_f: Tensor,
+    K_f: Tensor,
+    sigma_color: float,
+    max_color_exponent: float,
+    outs: list,
+    merge: bool,
+    prior_weight: float,
+) -> None:
+    """``_upsample_nb`` per batch item; ``outs[i]`` = its four ``(H, W)`` / ``(3, H, W)`` arrays."""
+    depth_c, normal_c, conf_d_c, conf_n_c, image_c, K_c = prior
+    np_dtype = _np_dtype(depth_c)
+    kc, kf = torch.linalg.inv(K_c.double()), torch.linalg.inv(K_f.double())
+    ixs, wxs = _upsample_columns(image_f.shape[-1], depth_c.shape[-1])
     for i in range(depth_c.shape[0]):
 
         def arr(t: Tensor, i: int = i) -> np.ndarray:
             return _item(t, i, np_dtype)
 
-        d = np.empty((hf, wf), np_dtype)
-        n = np.empty((3, hf, wf), np_dtype)
-        cd = np.empty((hf, wf), np_dtype)
-        cn = np.empty((hf, wf), np_dtype)
         with _LAUNCH:
             _upsample_nb(
                 arr(depth_c[:, 0]),
@@ -986,26 +1039,91 @@ def upsample_prior_numba(
                 MAX_DEPTH_RATIO,
                 ixs,
                 wxs,
-                d,
-                n,
-                cd,
-                cn,
+                *outs[i],
+                merge,
+                float(prior_weight),
             )
-        outs.append((d, n, cd, cn))
+
+
+def upsample_prior_numba(
+    depth_c: Tensor,
+    normal_c: Tensor,
+    conf_d_c: Tensor,
+    conf_n_c: Tensor,
+    image_c: Tensor,
+    K_c: Tensor,
+    image_f: Tensor,
+    K_f: Tensor,
+    sigma_color: float,
+    max_color_exponent: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """:func:`idnrefine.solver.pyramid.upsample_prior` in one pass (CPU, no gradient); same arguments."""
+    _require_numba()
+    np_dtype = _np_dtype(depth_c)
+    hf, wf = image_f.shape[-2:]
+    outs = [
+        (
+            np.empty((hf, wf), np_dtype),
+            np.empty((3, hf, wf), np_dtype),
+            np.empty((hf, wf), np_dtype),
+            np.empty((hf, wf), np_dtype),
+        )
+        for _ in range(depth_c.shape[0])
+    ]
+    prior = (depth_c, normal_c, conf_d_c, conf_n_c, image_c, K_c)
+    _upsample_launch(prior, image_f, K_f, sigma_color, max_color_exponent, outs, False, 1.0)
     d_t, n_t, cd_t, cn_t = _stack(outs, depth_c.device)
     return d_t, n_t, cd_t, cn_t
 
 
+def _writable_views(ts: Sequence[Tensor], np_dtype) -> list[list[np.ndarray]] | None:
+    """Per batch item, numpy views of ``ts`` (written through to the tensors), or None where a
+    tensor is not a C-contiguous CPU tensor of ``np_dtype`` (a view would be a copy)."""
+    want = torch.float64 if np_dtype == np.float64 else torch.float32
+    if any(t.device.type != "cpu" or t.dtype != want or not t.is_contiguous() or t.requires_grad for t in ts):
+        return None
+    return [[t[i, 0].numpy() if t.shape[1] == 1 else t[i].numpy() for t in ts] for i in range(ts[0].shape[0])]
+
+
+def take_prior_numba_(
+    depth: Tensor,
+    normal: Tensor,
+    conf_d: Tensor,
+    conf_n: Tensor,
+    image: Tensor,
+    K: Tensor,
+    prior: tuple,
+    sigma_color: float,
+    prior_weight: float,
+    max_color_exponent: float = MAX_COLOR_EXPONENT,
+) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+    """``solve.take_prior`` in place (CPU, no gradient): upsampling and the take rule in one pass,
+    without full-size prior maps. Returns the (modified) inputs, or None where they are not
+    contiguous float CPU tensors of the prior's dtype (the caller then takes the copying path).
+    """
+    _require_numba()
+    views = _writable_views((depth, normal, conf_d, conf_n), _np_dtype(prior[0]))
+    if views is None or depth.dtype != prior[0].dtype:
+        return None
+    _upsample_launch(prior, image, K, sigma_color, max_color_exponent, views, True, prior_weight)
+    return depth, normal, conf_d, conf_n
+
+
 def downsample_numba(
-    depth: Tensor, normal: Tensor, conf_d: Tensor, conf_n: Tensor, image: Tensor, K: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """:func:`idnrefine.solver.pyramid.downsample` in one pass (CPU, no gradient); same arguments."""
+    depth: Tensor, normal: Tensor | None, conf_d: Tensor, conf_n: Tensor | None, image: Tensor, K: Tensor
+) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None, Tensor, Tensor]:
+    """:func:`idnrefine.solver.pyramid.downsample` in one pass (CPU, no gradient); same arguments.
+
+    ``normal`` and ``conf_n`` None: only depth, its confidence and the image are pooled (None
+    for the normals out), for a pyramid whose normals are estimated per level.
+    """
     from idnrefine.geometry import scale_intrinsics
     from idnrefine.solver.pyramid import SHARPNESS, next_size
 
     _require_numba()
     np_dtype = _np_dtype(depth)
     h2, w2 = next_size(*depth.shape[-2:])
+    normals = normal is not None and conf_n is not None
     outs = []
     for i in range(depth.shape[0]):
 
@@ -1013,19 +1131,25 @@ def downsample_numba(
             return _item(t, i, np_dtype)
 
         img = arr(image)
+        nshape, cshape = ((3, h2, w2), (h2, w2)) if normals else ((3, 1, 1), (1, 1))
         o = (
             np.empty((h2, w2), np_dtype),
-            np.empty((3, h2, w2), np_dtype),
+            np.empty(nshape, np_dtype),
             np.empty((h2, w2), np_dtype),
-            np.empty((h2, w2), np_dtype),
+            np.empty(cshape, np_dtype),
             np.empty((img.shape[0], h2, w2), np_dtype),
         )
+        if normals:
+            assert normal is not None and conf_n is not None
+            n_in, cn_in = arr(normal), arr(conf_n[:, 0])
+        else:  # same array types (one compiled signature), never read
+            n_in, cn_in = np.zeros((3, 1, 1), np_dtype), np.zeros((1, 1), np_dtype)
         with _LAUNCH:
-            _downsample_nb(
-                arr(depth[:, 0]), arr(normal), arr(conf_d[:, 0]), arr(conf_n[:, 0]), img, float(SHARPNESS), *o
-            )
+            _downsample_nb(arr(depth[:, 0]), n_in, arr(conf_d[:, 0]), cn_in, img, float(SHARPNESS), *o, normals)
         outs.append(o)
     d_t, n_t, cd_t, cn_t, img_t = _stack(outs, depth.device)
+    if not normals:
+        return d_t, None, cd_t, None, img_t, scale_intrinsics(K, 0.5)
     return d_t, n_t, cd_t, cn_t, img_t, scale_intrinsics(K, 0.5)
 
 

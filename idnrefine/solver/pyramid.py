@@ -29,6 +29,8 @@ def reaches_everywhere(measured: Tensor, reach: int) -> bool:
 
     Separable max-pooling of the ``(B, 1, H, W)`` bool mask: O(reach) per pixel, not O(reach²).
     """
+    if bool(measured.all()):  # dense input: nothing to dilate (the pooling below is ~0.1 s at 4 MP)
+        return True
     m = measured.to(torch.float32)
     k = 2 * reach + 1
     m = F.max_pool2d(m, (1, k), stride=1, padding=(0, reach)) if reach > 0 else m

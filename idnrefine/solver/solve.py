@@ -63,24 +63,29 @@ class SolveResult:
 def _clean(
     depth: Tensor, normal: Tensor | None, conf_d: Tensor, conf_n: Tensor | None
 ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
-    """Missing depth (0, negative, non-finite) and non-finite maps become "no data", conf 0."""
-    valid = valid_depth(depth)
-    depth = torch.where(valid, depth, torch.zeros_like(depth))
+    """Missing depth (0, negative, non-finite) and non-finite maps become "no data", conf 0.
 
-    def conf(c: Tensor, extra: Tensor) -> Tensor:
-        c = torch.where(torch.isfinite(c), c, torch.zeros_like(c)).clamp(0, 1)
-        c = torch.where(extra & (c >= CONF_EPS), c, torch.zeros_like(c))
-        return c
+    Returns new tensors (never the inputs: the kernels may take them over as their state), made
+    with masks rather than ``where`` against zero maps (fewer full-size temporaries).
+    Out-of-place throughout: the torch path differentiates through it.
+    """
+    invalid = ~valid_depth(depth)
+    depth = depth.masked_fill(invalid, 0.0)
 
-    conf_d = conf(conf_d, valid)
+    def conf(c: Tensor, extra_invalid: Tensor) -> Tensor:
+        c = torch.nan_to_num(c, nan=0.0, posinf=0.0, neginf=0.0).clamp(0, 1)
+        return c.masked_fill(extra_invalid | (c < CONF_EPS), 0.0)
+
+    conf_d = conf(conf_d, invalid)
     if normal is not None:
-        nvalid = torch.isfinite(normal).all(1, keepdim=True) & (norm3(torch.nan_to_num(normal)) > 0.5)
-        normal = torch.where(nvalid, torch.nan_to_num(normal), default_normal(depth))
+        finite = torch.nan_to_num(normal)
+        nbad = ~(torch.isfinite(normal).all(1, keepdim=True) & (norm3(finite) > 0.5))
+        normal = torch.where(nbad, default_normal(depth), finite)
         normal = normal / norm3(normal)
         if conf_n is not None:
-            conf_n = conf(conf_n, valid & nvalid)
+            conf_n = conf(conf_n, invalid | nbad)
         else:
-            conf_n = torch.where(nvalid, conf_d, torch.zeros_like(conf_d))
+            conf_n = conf_d.masked_fill(nbad, 0.0)
     return depth, normal, conf_d, conf_n
 
 
@@ -131,17 +136,23 @@ def take_prior(
     sigma_color: float,
     prior_weight: float,
     backend: str = "torch",
+    inplace: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """Hand a coarser level's solution ``prior = (d, n, c_d, c_n, image, K)`` to this level.
 
     A pixel takes the prior's depth (confidence × ``prior_weight``) where its own depth confidence
     is lower or it has no depth. Depth and normal priors are taken separately: an isolated sparse
     point keeps its measured depth but takes the coarse plane's normal, which it could not fit.
+    ``inplace=True`` (numba backend): ``d, n, cd, cn`` may be overwritten and returned.
     """
     pd, pn, pcd, pcn, pimg, pk = prior
     if backend == "numba":
         from idnrefine.solver import fast
 
+        if inplace:  # one pass, no full-size prior maps
+            done = fast.take_prior_numba_(d, n, cd, cn, img, k, prior, sigma_color, prior_weight, MAX_COLOR_EXPONENT)
+            if done is not None:
+                return done
         up = fast.upsample_prior_numba
     else:
         up = upsample_prior
@@ -173,17 +184,38 @@ def _solve_level(
     decay: float,
     affinity: Tensor | None = None,
     backend: str = "torch",
+    own: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``.
 
     ``backend`` ``numba`` / ``triton`` run the fused kernels of ``solver.fast`` (same results, no
-    gradient); ``torch`` is the differentiable reference below.
+    gradient); ``torch`` is the differentiable reference below. ``own=True``: the numba kernels
+    may take the maps over as their state (the caller no longer uses them).
     """
-    if backend in ("numba", "triton"):
-        from idnrefine.solver import fast, fast_triton
+    if backend == "numba":
+        from idnrefine.solver import fast
 
-        run = fast.solve_level_numba if backend == "numba" else fast_triton.solve_level_triton
-        return run(
+        return fast.solve_level_numba(
+            depth,
+            normal,
+            conf_d,
+            conf_n,
+            image,
+            K,
+            iterations=iterations,
+            offsets=offsets,
+            alpha=alpha,
+            sigma_spatial=sigma_spatial,
+            sigma_color=sigma_color,
+            anchor=anchor,
+            decay=decay,
+            affinity=affinity,
+            own=own,
+        )
+    if backend == "triton":
+        from idnrefine.solver import fast_triton
+
+        return fast_triton.solve_level_triton(
             depth,
             normal,
             conf_d,
@@ -229,7 +261,7 @@ def _initial_normals(
         n, support, compact = fast.normals_from_depth_numba(
             depth, conf_d, image, K, offsets, sigma_spatial, sigma_color
         )
-        return n, conf_d * support, compact
+        return n, support.mul_(conf_d), compact  # the kernel's own buffer: no copy
     aff = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
     n, support = normals_from_depth(depth, K, weight=conf_d, offsets=offsets, affinity=aff)
     return n, conf_d * support, aff
@@ -280,22 +312,23 @@ def solve_torch(
         backend=backend,
     )
 
-    # level 0 is the input resolution; estimated normals are re-fitted on every level, where
-    # pooled sparse points are dense enough to fit planes
-    if backend == "numba":
+    # level 0 is the input resolution. Estimated normals are fitted on every level, where pooled
+    # sparse points are dense enough to fit planes; they (and the level's affinity) depend on the
+    # level's depth and confidence only, so they are made when the level is solved: the pyramid
+    # then holds depth, confidence and image per level, and one level's affinity exists at a time.
+    fused = backend == "numba"
+    down: Any
+    if fused:
         from idnrefine.solver import fast
 
         down = fast.downsample_numba
     else:
         down = downsample
-    pyramid = []
+    pyramid: list[tuple | None] = []
     d, n, cd, cn, img, k = depth, normal, conf_d, conf_n, image, K
+    del depth, normal, conf_d, conf_n
     while True:
-        aff = None
-        if estimate:
-            n, cn, aff = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color, backend)
-        assert n is not None and cn is not None  # estimated above, or given (then _clean set conf_n)
-        pyramid.append((d, n, cd, cn, img, k, aff))
+        pyramid.append((d, n, cd, cn, img, k))
         hh, ww = d.shape[-2:]
         if levels is not None:
             more = len(pyramid) < max(1, int(levels)) and max(hh, ww) > 1
@@ -304,22 +337,47 @@ def solve_torch(
             # (e.g. 95 % noise at confidence 0.05) is pooled until the trusted part is dense
             strong = (cd > 0) & (cd >= 0.5 * cd.amax(dim=(1, 2, 3), keepdim=True))
             more = want_coarser(strong, reach * max(int(o) for o in offsets))
+            del strong
         if not more:
             break
-        d, n, cd, cn, img, k = down(d, n, cd, cn, img, k)
+        if estimate and fused:
+            d, n, cd, cn, img, k = down(d, None, cd, None, img, k)
+        elif estimate:  # the torch pooling wants normals: any, the level fits its own
+            d, _, cd, _, img, k = down(d, default_normal(d), cd, cd, img, k)
+        else:
+            d, n, cd, cn, img, k = down(d, n, cd, cn, img, k)
     n_levels = len(pyramid)
 
     prior: tuple | None = None
     for lvl in reversed(range(n_levels)):
-        d, n, cd, cn, img, k, aff = pyramid[lvl]
+        level = pyramid[lvl]
+        assert level is not None
+        d, n, cd, cn, img, k = level
+        pyramid[lvl] = level = None  # the level's maps are the state below: no second reference
+        aff = None
+        if estimate:
+            n, cn, aff = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color, backend)
+        assert n is not None and cn is not None  # estimated above, or given (then _clean set conf_n)
         if prior is not None:
-            d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight, backend)
-        d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, affinity=aff, **kw)
+            d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight, backend, inplace=fused)
+            prior = None
+        d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, affinity=aff, own=fused, **kw)
+        del aff
         prior = (d, n, cd, cn, img, k)
 
     assert prior is not None  # the pyramid has at least one level
     d, n, cd, cn, _, _ = prior
+    del prior
     filled = d > 0
+    if fused:  # the kernels' own buffers, no gradient: in place
+        empty = ~filled
+        return SolveResult(
+            depth=d.masked_fill_(empty, 0.0),
+            normal=n,
+            confidence=cd.masked_fill_(empty, 0.0).clamp_(0, 1),
+            confidence_normal=cn.masked_fill_(empty, 0.0).clamp_(0, 1),
+            levels=n_levels,
+        )
     return SolveResult(
         depth=torch.where(filled, d, torch.zeros_like(d)),
         normal=n,
