@@ -1153,6 +1153,31 @@ def downsample_numba(
     return d_t, n_t, cd_t, cn_t, img_t, scale_intrinsics(K, 0.5)
 
 
+def _load_trim() -> Any:
+    import ctypes
+    import ctypes.util
+
+    try:
+        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
+    except (OSError, AttributeError):  # not glibc: nothing to do
+        return None
+
+
+_MALLOC_TRIM = _load_trim()
+
+
+def release_free_memory() -> None:
+    """Hands freed heap pages back to the OS (glibc ``malloc_trim``; a no-op elsewhere).
+
+    glibc keeps freed maps of a few MB in its heap (its mmap threshold grows to 32 MB after the
+    first large free), so a stage's freed temporaries stayed resident under the next stage's new
+    maps: 0-44 MB over the live maps at 4 MP, varying run to run (measured: 260-300 MB against
+    256 MB live, dense 2048x2048). Called between the solve's stages; costs well under a ms.
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
 def numba_available() -> bool:
     return HAVE_NUMBA and os.environ.get("IDNREFINE_NO_NUMBA", "") == ""
 

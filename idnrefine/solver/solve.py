@@ -66,15 +66,21 @@ def _clean(
     """Missing depth (0, negative, non-finite) and non-finite maps become "no data", conf 0.
 
     Returns new tensors (never the inputs: the kernels may take them over as their state), made
-    with masks rather than ``where`` against zero maps (fewer full-size temporaries).
-    Out-of-place throughout: the torch path differentiates through it.
+    with masks rather than ``where`` against zero maps, in place on the new tensor where no
+    gradient is wanted (one full-size map per output, not three: at 4 MP the temporaries stayed
+    resident in the heap and raised the solve's peak).
     """
+    grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (depth, normal, conf_d, conf_n))
     invalid = ~valid_depth(depth)
     depth = depth.masked_fill(invalid, 0.0)
 
     def conf(c: Tensor, extra_invalid: Tensor) -> Tensor:
-        c = torch.nan_to_num(c, nan=0.0, posinf=0.0, neginf=0.0).clamp(0, 1)
-        return c.masked_fill(extra_invalid | (c < CONF_EPS), 0.0)
+        c = torch.nan_to_num(c, nan=0.0, posinf=0.0, neginf=0.0)
+        if grad:
+            c = c.clamp(0, 1)
+            return c.masked_fill(extra_invalid | (c < CONF_EPS), 0.0)
+        c.clamp_(0, 1)
+        return c.masked_fill_(extra_invalid | (c < CONF_EPS), 0.0)
 
     conf_d = conf(conf_d, invalid)
     if normal is not None:
@@ -318,12 +324,14 @@ def solve_torch(
     # then holds depth, confidence and image per level, and one level's affinity exists at a time.
     fused = backend == "numba"
     down: Any
+    release: Any = lambda: None  # noqa: E731
     if fused:
         from idnrefine.solver import fast
 
-        down = fast.downsample_numba
+        down, release = fast.downsample_numba, fast.release_free_memory
     else:
         down = downsample
+    release()  # _clean's temporaries: freed, not yet returned
     pyramid: list[tuple | None] = []
     d, n, cd, cn, img, k = depth, normal, conf_d, conf_n, image, K
     del depth, normal, conf_d, conf_n
@@ -354,6 +362,7 @@ def solve_torch(
         assert level is not None
         d, n, cd, cn, img, k = level
         pyramid[lvl] = level = None  # the level's maps are the state below: no second reference
+        release()  # before this level's affinity and normals: the previous level's freed maps
         aff = None
         if estimate:
             n, cn, aff = _initial_normals(d, cd, img, k, offsets, sigma_spatial, sigma_color, backend)
