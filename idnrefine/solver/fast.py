@@ -32,7 +32,11 @@ Measured: see ``benchmarks/README.md`` (``python benchmarks/solver.py``).
 Memory: the affinity is symmetric (``w_ij`` at ``i`` for offset ``(dy, dx)`` equals ``w_ji`` at
 ``j`` for ``(-dy, -dx)``, bit for bit), so :func:`compact_affinity` stores 8 of the 16 maps and the
 kernels read "up" and "left" neighbours' weights at the neighbour. A level then needs the
-8 affinity maps plus 8 state maps (depth x2, conf_d x2, normal x3, conf_n).
+8 affinity maps plus 8 state maps (depth x2, conf_d x2, normal x3, conf_n). ``solve`` hands the
+kernels the maps it owns (``own=True``: no copies in, a batch of one shares the kernels' buffers
+out), the upsampling kernel applies ``take_prior`` in place (``merge``), and freed heap pages go
+back to the OS between stages (:func:`release_free_memory`): 260 MB over the inputs for the whole
+default solve at 2048x2048 (``benchmarks/README.md``).
 """
 
 from __future__ import annotations
