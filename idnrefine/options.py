@@ -110,6 +110,9 @@ class SolverOptions:
         prior_weight: confidence factor of the coarser level's solution used as prior.
         reach: holes must lie within ``reach`` x the largest offset of data at the coarsest level.
         backend: ``auto`` (fused kernels when no gradient is needed), ``torch``, ``numba``, ``triton``.
+        propagation: how a neighbour's plane enters the D-step: ``plane`` (the paper: ``d_{j→i}``
+            weighted by ``c_d,j c_n,j w_ij``) or ``blend`` (weighted by ``c_d,j w_ij``, its slope
+            scaled by ``c_n,j``: an unsure normal lends its depth flat; docs/solver.md).
     """
 
     iterations: int = 10
@@ -123,6 +126,7 @@ class SolverOptions:
     prior_weight: float = 0.5
     reach: int = 1
     backend: str = "auto"
+    propagation: str = "plane"
 
     def check(self) -> SolverOptions:
         _at_least("iterations", self.iterations, 1)
@@ -137,6 +141,7 @@ class SolverOptions:
         _within("prior_weight", self.prior_weight, 0.0, 1.0)
         _at_least("reach", self.reach, 0)
         _one_of("backend", self.backend, SOLVER_BACKENDS)
+        _one_of("propagation", self.propagation, ("plane", "blend"))
         return self
 
 
@@ -145,7 +150,7 @@ class SolverOptions:
 #: surfaces away step by step (Abs Rel on well-measured pixels 0.0032 -> 0.0083; "initial": 0.0024).
 #: (``reach=1``, one more pyramid level for big holes, was measured here first and is now the
 #: solver's own default: with 2 the 40 px hole on the demo's white wall filled with wrong planes.)
-RUN_SOLVER = SolverOptions(anchor="initial")
+RUN_SOLVER = SolverOptions(anchor="initial", propagation="blend")
 
 
 # ---------------------------------------------------------------------------------- consistency

@@ -73,9 +73,10 @@ def _close(ref, out, depth_rtol, normal_atol, conf_atol):
 
 @pytest.mark.parametrize("scene", list(SCENES))
 @pytest.mark.parametrize("anchor", ["current", "initial"])
-def test_level_float32_matches_torch(scene, anchor):
+@pytest.mark.parametrize("propagation", ["plane", "blend"])
+def test_level_float32_matches_torch(scene, anchor, propagation):
     d, n, cd, cn, image, K = _batch([SCENES[scene]()], torch.float32)
-    kw = dict(LEVEL, iterations=4, anchor=anchor)
+    kw = dict(LEVEL, iterations=4, anchor=anchor, propagation=propagation)
     ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
     out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
     _close(ref, out, 1e-4, 1e-4, 1e-4)
@@ -87,8 +88,8 @@ def test_level_float64_batch_general_K_is_exact():
     a, b = _realish(2), _realish(5)
     b = (b[0], b[1] * np.array([[1.1, 1, 1], [1, 0.9, 1], [1, 1, 1]]), *b[2:])
     d, n, cd, cn, image, K = _batch([a, b], torch.float64)
-    for anchor in ("current", "initial"):
-        kw = dict(LEVEL, iterations=3, anchor=anchor)
+    for anchor, propagation in (("current", "plane"), ("initial", "plane"), ("initial", "blend")):
+        kw = dict(LEVEL, iterations=3, anchor=anchor, propagation=propagation)
         ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
         out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
         _close(ref, out, 1e-10, 1e-10, 1e-10)
@@ -194,17 +195,18 @@ def test_downsample_kernel_matches_pyramid(dtype, tol):
     assert (ref[3] == 0).any()
 
 
-@pytest.mark.parametrize("anchor", ["current", "initial"])
-def test_full_pyramid_solve_matches_torch(anchor):
+@pytest.mark.parametrize("anchor,propagation", [("current", "plane"), ("initial", "plane"), ("initial", "blend")])
+def test_full_pyramid_solve_matches_torch(anchor, propagation):
     """Through ``solve()`` (pyramid, estimated normals) on sparse input. In float32 the torch path
     itself is ~1e-4 from float64 here (the 2x2 fits of sparse pyramids are ill-conditioned), so the
     float32 fast path is checked against float64 torch, and float64 against float64."""
     image, K, depth, _, _ = four_planes(128, f=128.0, seed=0)
     keep = np.random.default_rng(0).random(depth.shape) < 0.01
     sparse = np.where(keep, depth, 0.0)
-    ref = solve(sparse, None, image, K, keep.astype(float), anchor=anchor, backend="torch")
-    f64 = solve(sparse, None, image, K, keep.astype(float), anchor=anchor, backend="numba")
-    f32 = solve(sparse.astype(np.float32), None, image, K, keep.astype(np.float32), anchor=anchor, backend="numba")
+    kw = dict(anchor=anchor, propagation=propagation)
+    ref = solve(sparse, None, image, K, keep.astype(float), backend="torch", **kw)
+    f64 = solve(sparse, None, image, K, keep.astype(float), backend="numba", **kw)
+    f32 = solve(sparse.astype(np.float32), None, image, K, keep.astype(np.float32), backend="numba", **kw)
     assert ref.levels == f64.levels == f32.levels > 1
     np.testing.assert_allclose(f64.depth, ref.depth, rtol=1e-9)
     np.testing.assert_allclose(f64.normal, ref.normal, atol=1e-8)

@@ -172,10 +172,13 @@ def _d_kernel(
     plane_eps,
     ratio_max,
     conf_eps,
+    blend,
     out_d,
     out_cd,
 ):
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
+
+    ``blend`` 1: ``propagation="blend"`` (``steps.d_step``), 0: the paper's plane propagation.
 
     Per row, neighbours outer and pixels inner: the inner loop streams contiguous 0-based row
     slices without bounds tests (each neighbour's valid x-range is cut in advance) and without
@@ -187,15 +190,19 @@ def _d_kernel(
     nk = dys.shape[0]
     dt = depth.dtype
     # constants in the maps' dtype: a Python float would promote the float32 loop to float64
-    cst = np.empty(4, dt)
+    cst = np.empty(6, dt)
     cst[0] = 0.0
     cst[1] = -1.0
     cst[2] = 1.0 / ratio_max
     cst[3] = ratio_max
+    cst[4] = 1.0 if blend else 0.0
+    cst[5] = 1.0
     zero = cst[0]
     minus_one = cst[1]
     r_min = cst[2]
     r_max = cst[3]
+    bl = cst[4]
+    one = cst[5]
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
         rx = np.empty(w, dt)
@@ -264,11 +271,15 @@ def _d_kernel(
                 # bitwise & (no short circuit) keeps the loop free of branches
                 has_j = d_j > zero
                 ok = front & (ratio > r_min) & (ratio < r_max) & has_j
-                cw = c_dj * CN[i] * a
+                c_nj = CN[i]
+                # blend: weight c_d w (not c_d c_n w), slope scaled by c_n (steps.d_step)
+                g = c_nj + bl * (one - c_nj)
+                eff = ratio - bl * (one - c_nj) * (ratio - one)
+                cw = c_dj * g * a
                 wv = cw if ok else zero
                 fb = cw if (has_j & (ok ^ True)) else zero
                 ca = c_dj * a
-                NUM[i] += wv * (d_j * ratio)
+                NUM[i] += wv * (d_j * eff)
                 DEN[i] += wv
                 VO[i] += ca if wv > zero else zero
                 FN[i] += fb * d_j
@@ -888,6 +899,7 @@ def solve_level_numba(
     decay: float,
     affinity: Tensor | None = None,
     own: bool = False,
+    propagation: str = "plane",
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the numba kernels (CPU, no gradient). Same arguments, same results.
 
@@ -958,6 +970,7 @@ def solve_level_numba(
                     PLANE_EPS,
                     MAX_DEPTH_RATIO,
                     CONF_EPS,
+                    propagation == "blend",
                     d_next,
                     cd_next,
                 )

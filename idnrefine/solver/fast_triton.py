@@ -107,6 +107,7 @@ if HAVE_TRITON:
         plane_eps,
         ratio_max,
         conf_eps,
+        blend,
         out_d,
         out_cd,
         BLOCK: tl.constexpr,
@@ -143,7 +144,9 @@ if HAVE_TRITON:
             ratio = pnum / tl.where(front, pden, -1.0)
             has_j = d_j > 0.0
             ok = front & (ratio > rmin) & (ratio < ratio_max) & has_j
-            cw = c_dj * c_nj * a
+            # blend (1.0): weight c_d w, slope scaled by c_n (steps.d_step); 0.0: the paper's planes
+            cw = c_dj * (c_nj + blend * (1.0 - c_nj)) * a
+            ratio = ratio - blend * (1.0 - c_nj) * (ratio - 1.0)
             wv = tl.where(ok, cw, 0.0)
             fb = tl.where(has_j & (~ok), cw, 0.0)
             ca = c_dj * a
@@ -298,6 +301,7 @@ def solve_level_triton(
     anchor: str,
     decay: float,
     affinity: Tensor | None = None,
+    propagation: str = "plane",
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the Triton kernels (float32, no gradient); arguments as there.
 
@@ -350,6 +354,7 @@ def solve_level_triton(
                 PLANE_EPS,
                 MAX_DEPTH_RATIO,
                 CONF_EPS,
+                1.0 if propagation == "blend" else 0.0,
                 d_next,
                 cd_next,
                 BLOCK=BLOCK,

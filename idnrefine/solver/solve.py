@@ -191,6 +191,7 @@ def _solve_level(
     affinity: Tensor | None = None,
     backend: str = "torch",
     own: bool = False,
+    propagation: str = "plane",
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``.
 
@@ -217,6 +218,7 @@ def _solve_level(
             decay=decay,
             affinity=affinity,
             own=own,
+            propagation=propagation,
         )
     if backend == "triton":
         from idnrefine.solver import fast_triton
@@ -236,6 +238,7 @@ def _solve_level(
             anchor=anchor,
             decay=decay,
             affinity=affinity,
+            propagation=propagation,
         )
     if affinity is None:
         affinity = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
@@ -243,7 +246,7 @@ def _solve_level(
     d0, n0, cd0, cn0 = depth, normal, conf_d, conf_n
     for _ in range(iterations):
         ad, ac = (depth, conf_d) if anchor == "current" else (d0, cd0)
-        depth, sup_d = d_step(depth, normal, conf_d, conf_n, ad, ac, r, K, affinity, offsets, alpha)
+        depth, sup_d = d_step(depth, normal, conf_d, conf_n, ad, ac, r, K, affinity, offsets, alpha, propagation)
         conf_d = _evolve(conf_d, decay * sup_d, depth > 0)
         an, anc = (normal, conf_n) if anchor == "current" else (n0, cn0)
         normal, sup_n = n_step(depth, normal, conf_d, an, anc, r, K, affinity, offsets, alpha)
@@ -316,6 +319,7 @@ def solve_torch(
         anchor=opt.anchor,
         decay=opt.decay,
         backend=backend,
+        propagation=opt.propagation,
     )
 
     # level 0 is the input resolution. Estimated normals are fitted on every level, where pooled

@@ -71,11 +71,17 @@ def d_step(
     affinity: Tensor,
     offsets: Sequence[int],
     alpha: float,
+    propagation: str = "plane",
 ) -> tuple[Tensor, Tensor]:
     """D-step: depth from the data term and the neighbours' planes (normals fixed).
 
+    ``propagation="plane"`` (the paper):
     ``d_i ← (α c_i^a d̂_i + Σ_j c_d,j c_n,j w_ij d_{j→i}) / (α c_i^a + Σ_j c_d,j c_n,j w_ij)``
     with the neighbours' own confidences inside the sum (the supplementary's form).
+    ``propagation="blend"``: each neighbour counts with ``c_d,j w_ij`` and propagates
+    ``d_j (1 + c_n,j (d_{j→i}/d_j - 1))``: as much of its plane's slope as its normal is trusted,
+    so a neighbour with an unsure normal lends its depth flat instead of lending nothing (and its
+    wrong slope is not extrapolated across a hole; docs/solver.md).
 
     Args:
         depth, conf_d, conf_n, anchor_depth, anchor_conf: ``(B, 1, H, W)``.
@@ -88,7 +94,8 @@ def d_step(
     """
     num = alpha * anchor_conf * anchor_depth
     den = alpha * anchor_conf
-    c_prod = conf_d * conf_n
+    blend = propagation == "blend"
+    c_prod = conf_d if blend else conf_d * conf_n
     vouch = torch.zeros_like(depth)
     total = torch.zeros_like(depth)
     # order-0 fallback for pixels no valid plane reaches (all neighbours' planes edge-on, e.g.
@@ -98,6 +105,8 @@ def d_step(
         aff = affinity[:, k : k + 1]
         d_j = shift(depth, dy, dx)
         d_ji, ok = propagate(d_j, shift(normal, dy, dx), rays + ray_step(K, dy, dx), rays)
+        if blend:
+            d_ji = torch.where(ok, d_j + shift(conf_n, dy, dx) * (d_ji - d_j), d_ji)
         cw = shift(c_prod, dy, dx) * aff
         w = torch.where(ok, cw, torch.zeros_like(aff))
         fb = torch.where(~ok & (d_j > 0), cw, torch.zeros_like(aff))

@@ -195,6 +195,7 @@ def solve_tiled(
         anchor=anchor,
         decay=decay,
         backend=backend,
+        propagation=opt.propagation,
     )
 
     pyramid: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor] | None] = []
