@@ -11,6 +11,7 @@ chosen on; ``--frames 16`` there is the tuning set of docs/mvs.md).
                              [--weights PATH] [--threads 2] [--split held-back|tuning]
                              [--names 13,181,...] [--consistency-views 3] [--cut 0.4] [--tau 0.05]
                              [--near-margin 2] [--far-margin 1.25] [--range-percentile 2] [--coarse-planes 64]
+                             [--predictors planesweep,patchmatch] [--pm-sources N] [--pm key=value,...] [--bar]
 
 The last switches reproduce the experiments of docs/mvs.md (defaults: the shipped settings).
 
@@ -38,6 +39,7 @@ sys.path.insert(0, str(ROOT))
 from idnrefine.evaluation.metrics import aggregate, depth_metrics  # noqa: E402
 from idnrefine.io.posed import read_posed  # noqa: E402
 from idnrefine.mvs import depth_range  # noqa: E402
+from idnrefine.mvs.patchmatch import PatchMatchConfig, PatchMatchPredictor  # noqa: E402
 from idnrefine.mvs.planesweep import PlaneSweepConfig  # noqa: E402
 from idnrefine.mvs.predictor import PlaneSweepPredictor, load_predictor  # noqa: E402
 from idnrefine.mvs.stage import plan_views, predict_view, prediction_view  # noqa: E402
@@ -105,6 +107,13 @@ def main() -> None:
     ap.add_argument("--weights", default=None, help="network checkpoint to compare (default: plane sweep only)")
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--no-planesweep", action="store_true", help="only the network of --weights")
+    ap.add_argument("--predictors", default="planesweep,patchmatch",
+                    help="comma-separated: planesweep, patchmatch (each with and without the solver)")
+    ap.add_argument("--pm-sources", type=int, default=None,
+                    help="source views of PatchMatch (default: --sources); consistency views stay the same")
+    ap.add_argument("--pm", default="", help="PatchMatchConfig overrides, e.g. 'range_widen=1.5,conf_sigma=0.3'")
+    ap.add_argument("--bar", action="store_true",
+                    help="the 12 reference frames of benchmarks/realdata.py for the split (the issue's bar)")
     ap.add_argument("--cache", default=None, help="keep initial predictions here (rerun the solver stage only)")
     ap.add_argument("--split", choices=("held-back", "tuning"), default="held-back",
                     help="held-back: the last quarter (the reported figure); tuning: the first three quarters")
@@ -127,6 +136,10 @@ def main() -> None:
     # evenly spaced targets, away from the quarter's ends so every target has neighbours both sides
     pick = np.linspace(2, len(scene.views) - 3, args.frames).round().astype(int)
     targets = [scene.views[i] for i in pick]
+    if args.bar:
+        # benchmarks/realdata.py's pick_references(frames, 12): 5 frames away from the split's ends
+        pos = np.linspace(5, len(scene.views) - 6, 12).round().astype(int)
+        targets = [scene.views[i] for i in dict.fromkeys(pos.tolist())]
     if args.names:
         want = {int(x) for x in args.names.split(",")}
         targets = [v for v in scene.views if Path(v.name).stem.isdigit() and int(Path(v.name).stem) in want]
@@ -135,20 +148,37 @@ def main() -> None:
     if args.coarse_planes:
         cfg = dataclasses.replace(cfg, stages=(dataclasses.replace(cfg.stages[0], planes=args.coarse_planes),
                                                *cfg.stages[1:]))
-    predictors = [] if args.no_planesweep else [("plane sweep (built-in)", PlaneSweepPredictor(cfg))]
+    pm_cfg = PatchMatchConfig()
+    if args.pm:
+        kv = dict(x.split("=") for x in args.pm.split(","))
+        def conv(k: str, v: str):
+            old = getattr(pm_cfg, k)
+            return v in ("1", "true", "True") if isinstance(old, bool) else type(old)(v)
+
+        pm_cfg = dataclasses.replace(pm_cfg, **{k: conv(k, v) for k, v in kv.items()})
+    wanted = set(args.predictors.split(",")) - ({"planesweep"} if args.no_planesweep else set())
+    predictors = []  # (label, predictor, sources)
+    if "planesweep" in wanted:
+        predictors.append(("plane sweep (built-in)", PlaneSweepPredictor(cfg), args.sources))
+    if "patchmatch" in wanted:
+        predictors.append(("patchmatch (numba)", PatchMatchPredictor(pm_cfg), args.pm_sources or args.sources))
     if args.weights:
-        predictors.append((f"network ({Path(args.weights).name})", load_predictor(args.weights)))
+        predictors.append((f"network ({Path(args.weights).name})", load_predictor(args.weights), args.sources))
+    h, w = targets[0].height, targets[0].width
     print(f"hololens-000 {args.split} frames {scene.views[0].name}..{scene.views[-1].name}: "
-          f"{len(targets)} targets, {args.sources} sources each, {args.threads} CPU threads\n")
-    print("| predictor | stage | " + " | ".join(KEYS) + " | s/view |")
-    print("|" + "---|" * (len(KEYS) + 3))
-    for label, pred in predictors:
+          f"{len(targets)} targets at {w}x{h}, {args.threads} CPU threads\n")
+    print("| predictor | sources | stage | " + " | ".join(KEYS) + " | s/view | s/MP | s/MP/source |")
+    print("|" + "---|" * (len(KEYS) + 6))
+    for label, pred, nsrc in predictors:
         cache = None if args.cache is None else Path(args.cache) / label.split()[0]
-        a, f, b, tp, tr = evaluate(pred, scene, targets, args.sources, args.iterations, cache,
+        a, f, b, tp, tr = evaluate(pred, scene, targets, nsrc, args.iterations, cache,
                                    args.consistency_views, args.cut, args.tau)
-        print(f"| {label} | (a) initial | " + " | ".join(f"{a[k]:.3f}" for k in KEYS) + f" | {tp:.1f} |", flush=True)
-        print(f"| {label} | initial, conf >= 0.5 | " + " | ".join(f"{f[k]:.3f}" for k in KEYS) + " | |", flush=True)
-        print(f"| {label} | (b) + solver | " + " | ".join(f"{b[k]:.3f}" for k in KEYS) + f" | {tp + tr:.1f} |", flush=True)
+        mp = h * w / 1e6
+        cost = f" | {tp / mp:.1f} | {tp / mp / nsrc:.2f} |"
+        row = lambda m: " | ".join(f"{m[k]:.3f}" for k in KEYS)  # noqa: E731
+        print(f"| {label} | {nsrc} | (a) initial | {row(a)} | {tp:.1f}{cost}", flush=True)
+        print(f"| {label} | {nsrc} | initial, conf >= 0.5 | {row(f)} | | | |", flush=True)
+        print(f"| {label} | {nsrc} | (b) + solver | {row(b)} | {tp + tr:.1f} | | |", flush=True)
 
 
 if __name__ == "__main__":

@@ -589,7 +589,7 @@ def demo_cmd(out, seed, device):
     type=click.Choice(list(PREDICTORS)),
     default=_MVS.predictor,
     show_default=True,
-    help="auto: the shipped network if any, else the plane sweep.",
+    help="auto: the shipped network if any, else the plane sweep; patchmatch: PatchMatch stereo (CPU).",
 )
 @click.option("--weights", default=_MVS.weights, help="Network checkpoint (implies the network predictor).")
 @click.option(

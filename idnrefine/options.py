@@ -38,7 +38,7 @@ COLMAP_INPUTS = ("auto", "dense", "sparse")
 LAYOUTS = ("auto", "colmap", "idn", "deepvideomvs", "scannet", "tum")
 #: what ``idnrefine refine`` reads: COLMAP workspaces, MVSNet-family outputs, OpenMVS depth maps
 REFINE_LAYOUTS = ("auto", "colmap", "mvsnet", "openmvs")
-PREDICTORS = ("auto", "planesweep", "network")
+PREDICTORS = ("auto", "planesweep", "patchmatch", "network")
 
 
 def flag(name: str) -> str:
@@ -291,7 +291,8 @@ class MvsOptions:
 
     Attributes:
         predictor: ``auto`` (the shipped network if any, else the plane sweep), ``planesweep``,
-            or ``network`` (needs ``weights`` or a shipped checkpoint).
+            ``patchmatch`` (:mod:`idnrefine.mvs.patchmatch`, CPU) or ``network`` (needs ``weights``
+            or a shipped checkpoint).
         weights: a network checkpoint (implies ``network``).
         matching_views: source images each target is matched against.
         depth_range: ``(near, far)`` to sweep; None: per view, from the sparse points, else
@@ -309,8 +310,8 @@ class MvsOptions:
 
     def check(self) -> MvsOptions:
         _one_of("predictor", self.predictor, PREDICTORS)
-        if self.weights is not None and self.predictor == "planesweep":
-            raise _bad("weights", "is for the network predictor, not --predictor planesweep")
+        if self.weights is not None and self.predictor in ("planesweep", "patchmatch"):
+            raise _bad("weights", f"is for the network predictor, not --predictor {self.predictor}")
         _at_least("matching_views", self.matching_views, 1)
         if self.depth_range is not None:
             lo, hi = self.depth_range

@@ -1,5 +1,5 @@
 """Multi-view stereo from posed images: the predictor stage of ``idnrefine mvs`` (the plane sweep,
-the paper's network) and training. The run over views is ``idnrefine.pipeline.run_mvs``.
+PatchMatch, the paper's network) and training. The run over views is ``idnrefine.pipeline.run_mvs``.
 
 Public API (imported lazily, so ``import idnrefine.mvs`` stays light)::
 
@@ -7,7 +7,9 @@ Public API (imported lazily, so ``import idnrefine.mvs`` stays light)::
     predict_view(target, sources, predictor, depth_range)   # initial depth/normal/confidence (numpy)
     prediction_view(target, initial)              # the prediction as a View for idnrefine.refine
     plane_sweep(image, sources, K, K_src, src_from_tgt, near, far, config)   # torch, (B,C,H,W)
-    PlaneSweepConfig, PlaneSweepPredictor, NetworkPredictor, IDNMVSNet, NetworkConfig
+    patch_match(gray, sources, K, K_src, src_from_tgt, near, far, config)    # numpy, CPU (numba)
+    PlaneSweepConfig, PlaneSweepPredictor, PatchMatchConfig, PatchMatchPredictor,
+    NetworkPredictor, IDNMVSNet, NetworkConfig
     load_predictor(MvsOptions(...))               # the plane sweep, the shipped network or a checkpoint
     idnrefine.mvs.train.train(config)             # idnrefine train (a submodule, not re-exported)
 """
@@ -25,6 +27,9 @@ _EXPORTS = {
     "PlaneSweepConfig": "planesweep",
     "SweepStage": "planesweep",
     "PlaneSweepPredictor": "predictor",
+    "patch_match": "patchmatch",
+    "PatchMatchConfig": "patchmatch",
+    "PatchMatchPredictor": "patchmatch",
     "Prediction": "prediction",
     "load_predictor": "predictor",
     "NetworkPredictor": "network",

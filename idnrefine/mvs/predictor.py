@@ -1,4 +1,4 @@
-"""One interface for the two initial-geometry predictors (plane sweep, the paper's network).
+"""One interface for the initial-geometry predictors (plane sweep, PatchMatch, the paper's network).
 
 A predictor maps a target image, its source images, intrinsics, relative poses and a depth range to
 an initial depth, normal and confidence (torch, ``(B, C, H, W)``). The plane sweep has no normal of
@@ -51,13 +51,18 @@ def load_predictor(
 
     ``predictor="auto"`` is the shipped network checkpoint when one is shipped in
     ``idnrefine/mvs/weights/``, else the plane sweep; ``weights`` loads the network from that
-    checkpoint. A string or path instead of options is a checkpoint (``"planesweep"``: the sweep).
+    checkpoint; ``patchmatch`` is :class:`~idnrefine.mvs.patchmatch.PatchMatchPredictor`. A string
+    or path instead of options is a checkpoint (``"planesweep"``, ``"patchmatch"``: those).
     """
     if options is None:
         options = MvsOptions()
     elif not isinstance(options, MvsOptions):
         spec = str(options)
-        options = MvsOptions(predictor="planesweep") if spec == "planesweep" else MvsOptions(weights=spec)
+        options = MvsOptions(predictor=spec) if spec in ("planesweep", "patchmatch") else MvsOptions(weights=spec)
+    if options.predictor == "patchmatch":
+        from idnrefine.mvs.patchmatch import PatchMatchPredictor  # numba kernels: loaded only when asked
+
+        return PatchMatchPredictor()
     weights = network_weights(options)
     if weights is None:
         return PlaneSweepPredictor()
@@ -67,9 +72,9 @@ def load_predictor(
 
 
 def network_weights(options: MvsOptions) -> str | Path | None:
-    """The checkpoint ``options`` select, or None for the plane sweep (the one rule of
-    :func:`load_predictor` and :func:`predictor_name`)."""
-    if options.predictor == "planesweep":
+    """The checkpoint ``options`` select, or None for the plane sweep and PatchMatch (the one rule
+    of :func:`load_predictor` and :func:`predictor_name`)."""
+    if options.predictor in ("planesweep", "patchmatch"):
         return None
     if options.weights is not None:
         return options.weights
@@ -83,6 +88,8 @@ def network_weights(options: MvsOptions) -> str | Path | None:
 
 def predictor_name(options: MvsOptions) -> str:
     """The name of the predictor :func:`load_predictor` would return, without loading it."""
+    if options.predictor == "patchmatch":
+        return "patchmatch"
     try:
         return PlaneSweepPredictor.name if network_weights(options) is None else "network"
     except IdnError:  # --predictor network without a checkpoint: named as asked
