@@ -112,7 +112,10 @@ class SolverOptions:
         backend: ``auto`` (fused kernels when no gradient is needed), ``torch``, ``numba``, ``triton``.
         propagation: how a neighbour's plane enters the D-step: ``plane`` (the paper: ``d_{j→i}``
             weighted by ``c_d,j c_n,j w_ij``) or ``blend`` (weighted by ``c_d,j w_ij``, its slope
-            scaled by ``c_n,j``: an unsure normal lends its depth flat; docs/solver.md).
+            scaled by ``min(1, c_n,j / full_slope_confidence)``: an unsure normal lends its depth
+            flat; docs/solver.md).
+        full_slope_confidence: with ``blend``, the normal confidence from which a neighbour lends
+            its plane's whole slope.
     """
 
     iterations: int = 10
@@ -127,6 +130,7 @@ class SolverOptions:
     reach: int = 1
     backend: str = "auto"
     propagation: str = "plane"
+    full_slope_confidence: float = 1.0
 
     def check(self) -> SolverOptions:
         _at_least("iterations", self.iterations, 1)
@@ -142,6 +146,7 @@ class SolverOptions:
         _at_least("reach", self.reach, 0)
         _one_of("backend", self.backend, SOLVER_BACKENDS)
         _one_of("propagation", self.propagation, ("plane", "blend"))
+        _within("full_slope_confidence", self.full_slope_confidence, 1e-6, 1.0)
         return self
 
 
@@ -150,6 +155,11 @@ class SolverOptions:
 #: surfaces away step by step (Abs Rel on well-measured pixels 0.0032 -> 0.0083; "initial": 0.0024).
 #: (``reach=1``, one more pyramid level for big holes, was measured here first and is now the
 #: solver's own default: with 2 the 40 px hole on the demo's white wall filled with wrong planes.)
+#: ``propagation="blend"`` was chosen on real data (benchmarks/realdata.py, tuning split, Abs Rel
+#: plane -> blend: SGBM filtered 0.129 -> 0.117, speckled 0.156 -> 0.137, SfM points 0.111 -> 0.103,
+#: network-style 0.145 -> 0.129; ``full_slope_confidence`` 0.5: 0.122 / 0.142 / 0.102 / 0.131, 0.25
+#: worse again). It costs the synthetic demo, whose plane-fit normals are right but not fully
+#: trusted: Abs Rel 0.0020 -> 0.0043 (0.5: 0.0029), still half the input's 0.0083.
 RUN_SOLVER = SolverOptions(anchor="initial", propagation="blend")
 
 

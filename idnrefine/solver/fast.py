@@ -178,7 +178,8 @@ def _d_kernel(
 ):
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
 
-    ``blend`` 1: ``propagation="blend"`` (``steps.d_step``), 0: the paper's plane propagation.
+    ``blend`` > 0: ``propagation="blend"`` with that full-slope confidence (``steps.d_step``), 0: the
+    paper's plane propagation.
 
     Per row, neighbours outer and pixels inner: the inner loop streams contiguous 0-based row
     slices without bounds tests (each neighbour's valid x-range is cut in advance) and without
@@ -190,18 +191,20 @@ def _d_kernel(
     nk = dys.shape[0]
     dt = depth.dtype
     # constants in the maps' dtype: a Python float would promote the float32 loop to float64
-    cst = np.empty(6, dt)
+    cst = np.empty(7, dt)
     cst[0] = 0.0
     cst[1] = -1.0
     cst[2] = 1.0 / ratio_max
     cst[3] = ratio_max
-    cst[4] = 1.0 if blend else 0.0
+    cst[4] = 1.0 if blend > 0.0 else 0.0
     cst[5] = 1.0
+    cst[6] = 1.0 / blend if blend > 0.0 else 0.0
     zero = cst[0]
     minus_one = cst[1]
     r_min = cst[2]
     r_max = cst[3]
     bl = cst[4]
+    inv_full = cst[6]
     one = cst[5]
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
@@ -274,7 +277,8 @@ def _d_kernel(
                 c_nj = CN[i]
                 # blend: weight c_d w (not c_d c_n w), slope scaled by c_n (steps.d_step)
                 g = c_nj + bl * (one - c_nj)
-                eff = ratio - bl * (one - c_nj) * (ratio - one)
+                s_j = min(c_nj * inv_full, one)
+                eff = ratio - bl * (one - s_j) * (ratio - one)
                 cw = c_dj * g * a
                 wv = cw if ok else zero
                 fb = cw if (has_j & (ok ^ True)) else zero
@@ -900,6 +904,7 @@ def solve_level_numba(
     affinity: Tensor | None = None,
     own: bool = False,
     propagation: str = "plane",
+    full_slope: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the numba kernels (CPU, no gradient). Same arguments, same results.
 
@@ -970,7 +975,7 @@ def solve_level_numba(
                     PLANE_EPS,
                     MAX_DEPTH_RATIO,
                     CONF_EPS,
-                    propagation == "blend",
+                    full_slope if propagation == "blend" else 0.0,
                     d_next,
                     cd_next,
                 )

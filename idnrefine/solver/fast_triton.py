@@ -145,8 +145,9 @@ if HAVE_TRITON:
             has_j = d_j > 0.0
             ok = front & (ratio > rmin) & (ratio < ratio_max) & has_j
             # blend (1.0): weight c_d w, slope scaled by c_n (steps.d_step); 0.0: the paper's planes
-            cw = c_dj * (c_nj + blend * (1.0 - c_nj)) * a
-            ratio = ratio - blend * (1.0 - c_nj) * (ratio - 1.0)
+            cw = c_dj * (c_nj + tl.where(blend > 0.0, 1.0, 0.0) * (1.0 - c_nj)) * a
+            s_j = tl.minimum(c_nj * tl.where(blend > 0.0, 1.0 / tl.maximum(blend, 1e-20), 0.0), 1.0)
+            ratio = ratio - tl.where(blend > 0.0, 1.0, 0.0) * (1.0 - s_j) * (ratio - 1.0)
             wv = tl.where(ok, cw, 0.0)
             fb = tl.where(has_j & (~ok), cw, 0.0)
             ca = c_dj * a
@@ -302,6 +303,7 @@ def solve_level_triton(
     decay: float,
     affinity: Tensor | None = None,
     propagation: str = "plane",
+    full_slope: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the Triton kernels (float32, no gradient); arguments as there.
 
@@ -354,7 +356,7 @@ def solve_level_triton(
                 PLANE_EPS,
                 MAX_DEPTH_RATIO,
                 CONF_EPS,
-                1.0 if propagation == "blend" else 0.0,
+                full_slope if propagation == "blend" else 0.0,
                 d_next,
                 cd_next,
                 BLOCK=BLOCK,

@@ -192,6 +192,7 @@ def _solve_level(
     backend: str = "torch",
     own: bool = False,
     propagation: str = "plane",
+    full_slope: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``.
 
@@ -219,6 +220,7 @@ def _solve_level(
             affinity=affinity,
             own=own,
             propagation=propagation,
+            full_slope=full_slope,
         )
     if backend == "triton":
         from idnrefine.solver import fast_triton
@@ -239,6 +241,7 @@ def _solve_level(
             decay=decay,
             affinity=affinity,
             propagation=propagation,
+            full_slope=full_slope,
         )
     if affinity is None:
         affinity = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
@@ -246,7 +249,9 @@ def _solve_level(
     d0, n0, cd0, cn0 = depth, normal, conf_d, conf_n
     for _ in range(iterations):
         ad, ac = (depth, conf_d) if anchor == "current" else (d0, cd0)
-        depth, sup_d = d_step(depth, normal, conf_d, conf_n, ad, ac, r, K, affinity, offsets, alpha, propagation)
+        depth, sup_d = d_step(
+            depth, normal, conf_d, conf_n, ad, ac, r, K, affinity, offsets, alpha, propagation, full_slope
+        )
         conf_d = _evolve(conf_d, decay * sup_d, depth > 0)
         an, anc = (normal, conf_n) if anchor == "current" else (n0, cn0)
         normal, sup_n = n_step(depth, normal, conf_d, an, anc, r, K, affinity, offsets, alpha)
@@ -320,6 +325,7 @@ def solve_torch(
         decay=opt.decay,
         backend=backend,
         propagation=opt.propagation,
+        full_slope=opt.full_slope_confidence,
     )
 
     # level 0 is the input resolution. Estimated normals are fitted on every level, where pooled

@@ -72,6 +72,7 @@ def d_step(
     offsets: Sequence[int],
     alpha: float,
     propagation: str = "plane",
+    full_slope: float = 1.0,
 ) -> tuple[Tensor, Tensor]:
     """D-step: depth from the data term and the neighbours' planes (normals fixed).
 
@@ -79,7 +80,8 @@ def d_step(
     ``d_i ← (α c_i^a d̂_i + Σ_j c_d,j c_n,j w_ij d_{j→i}) / (α c_i^a + Σ_j c_d,j c_n,j w_ij)``
     with the neighbours' own confidences inside the sum (the supplementary's form).
     ``propagation="blend"``: each neighbour counts with ``c_d,j w_ij`` and propagates
-    ``d_j (1 + c_n,j (d_{j→i}/d_j - 1))``: as much of its plane's slope as its normal is trusted,
+    ``d_j (1 + s_j (d_{j→i}/d_j - 1))``, ``s_j = min(1, c_n,j / full_slope)``: as much of its plane's
+    slope as its normal is trusted,
     so a neighbour with an unsure normal lends its depth flat instead of lending nothing (and its
     wrong slope is not extrapolated across a hole; docs/solver.md).
 
@@ -106,7 +108,8 @@ def d_step(
         d_j = shift(depth, dy, dx)
         d_ji, ok = propagate(d_j, shift(normal, dy, dx), rays + ray_step(K, dy, dx), rays)
         if blend:
-            d_ji = torch.where(ok, d_j + shift(conf_n, dy, dx) * (d_ji - d_j), d_ji)
+            s_j = (shift(conf_n, dy, dx) / full_slope).clamp(max=1.0)
+            d_ji = torch.where(ok, d_j + s_j * (d_ji - d_j), d_ji)
         cw = shift(c_prod, dy, dx) * aff
         w = torch.where(ok, cw, torch.zeros_like(aff))
         fb = torch.where(~ok & (d_j > 0), cw, torch.zeros_like(aff))

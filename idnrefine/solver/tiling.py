@@ -196,6 +196,7 @@ def solve_tiled(
         decay=decay,
         backend=backend,
         propagation=opt.propagation,
+        full_slope=opt.full_slope_confidence,
     )
 
     pyramid: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor] | None] = []
