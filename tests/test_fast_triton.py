@@ -24,15 +24,15 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.cuda
 @pytest.mark.skipif(not (torch.cuda.is_available() and fast_triton.HAVE_TRITON), reason="needs CUDA and triton")
 @pytest.mark.parametrize("scene", ["noisy_planes", "sparse", "realish"])
-@pytest.mark.parametrize("anchor", ["current", "initial"])
-def test_triton_level_matches_torch_on_cuda(scene, anchor):
+@pytest.mark.parametrize("anchor,propagation", [("current", "plane"), ("initial", "plane"), ("initial", "blend")])
+def test_triton_level_matches_torch_on_cuda(scene, anchor, propagation):
     sys.path.insert(0, str(Path(__file__).parent))
     import test_fast_level as T
 
     from idnrefine.solver.solve import _solve_level
 
     d, n, cd, cn, image, K = (x.cuda() for x in T._batch([T.SCENES[scene]()], torch.float32))
-    kw = dict(T.LEVEL, iterations=4, anchor=anchor)
+    kw = dict(T.LEVEL, iterations=4, anchor=anchor, propagation=propagation, full_slope=0.5)
     ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
     out = _solve_level(d, n, cd, cn, image, K, backend="triton", **kw)
     T._close(ref, out, 1e-4, 1e-4, 1e-4)

@@ -108,6 +108,7 @@ if HAVE_TRITON:
         ratio_max,
         conf_eps,
         blend,
+        inv_full,
         out_d,
         out_cd,
         BLOCK: tl.constexpr,
@@ -145,9 +146,9 @@ if HAVE_TRITON:
             has_j = d_j > 0.0
             ok = front & (ratio > rmin) & (ratio < ratio_max) & has_j
             # blend (1.0): weight c_d w, slope scaled by c_n (steps.d_step); 0.0: the paper's planes
-            cw = c_dj * (c_nj + tl.where(blend > 0.0, 1.0, 0.0) * (1.0 - c_nj)) * a
-            s_j = tl.minimum(c_nj * tl.where(blend > 0.0, 1.0 / tl.maximum(blend, 1e-20), 0.0), 1.0)
-            ratio = ratio - tl.where(blend > 0.0, 1.0, 0.0) * (1.0 - s_j) * (ratio - 1.0)
+            cw = c_dj * (c_nj + blend * (1.0 - c_nj)) * a
+            s_j = tl.minimum(c_nj * inv_full, 1.0)
+            ratio = ratio - blend * (1.0 - s_j) * (ratio - 1.0)
             wv = tl.where(ok, cw, 0.0)
             fb = tl.where(has_j & (~ok), cw, 0.0)
             ca = c_dj * a
@@ -356,7 +357,8 @@ def solve_level_triton(
                 PLANE_EPS,
                 MAX_DEPTH_RATIO,
                 CONF_EPS,
-                full_slope if propagation == "blend" else 0.0,
+                1.0 if propagation == "blend" else 0.0,  # blend: 1, the paper's planes: 0
+                1.0 / full_slope if propagation == "blend" else 0.0,
                 d_next,
                 cd_next,
                 BLOCK=BLOCK,
