@@ -864,13 +864,19 @@ def case_result(seq: Recording, refs: list[str], inputs: dict[str, CaseInput], o
     """Scores of one case over its references: per view, means, sparsification curves."""
     refined = read_refined(out, refs)
     per_view = {n: score_view(seq, n, inputs[n], refined[n], previews) for n in refs}
+    return {"views": refs, "methods": method_means(per_view, run), "per_view": per_view, "run": run,
+            "previews": str(previews)}
+
+
+def method_means(per_view: dict[str, dict], run: dict) -> dict:
+    """Every method's scores averaged over the views (:func:`mean_scores`); idnrefine's seconds from its run."""
     methods = {}
     for label in next(iter(per_view.values())):
-        means = mean_scores([per_view[n][label] for n in refs])
+        means = mean_scores([scores[label] for scores in per_view.values()])
         if label == "idnrefine":
             means["seconds"] = run["seconds_per_view"]
         methods[label] = means
-    return {"views": refs, "methods": methods, "per_view": per_view, "run": run, "previews": str(previews)}
+    return methods
 
 
 def case_dir(cache: Path, split: str, nviews: int, window: int) -> Path:
@@ -1307,13 +1313,8 @@ def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuil
     refined = read_refined(out, [net_name(n) for n in refs])
     previews = folder / "previews"
     per_view = {n: score_network_view(seq, n, scene, refined[net_name(n)], previews) for n in refs}
-    methods = {}
-    for label in next(iter(per_view.values())):
-        means = mean_scores([per_view[n][label] for n in refs])
-        if label == "idnrefine":
-            means["seconds"] = run["seconds_per_view"]
-        methods[label] = means
-    return {"views": refs, "methods": methods, "per_view": per_view, "run": run, "previews": str(previews),
+    return {"views": refs, "methods": method_means(per_view, run), "per_view": per_view, "run": run,
+            "previews": str(previews),
             "build": json.loads((ws / "build.json").read_text())}
 
 

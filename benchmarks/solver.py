@@ -247,14 +247,14 @@ class _Meter:
         self.patched = []
 
 
-def _copy_floor_s(nbytes: int) -> float:
-    """Best of 7 numpy copies of ``nbytes``: the time of writing the outputs once (same process)."""
+def _copy_floor_s(nbytes: int, repeats: int = 7) -> float:
+    """Best of ``repeats`` numpy copies of ``nbytes``: the time of writing the outputs once (same process)."""
     import numpy as np
 
     a = np.ones(nbytes // 4, np.float32)
     b = np.empty_like(a)
     best = 1e9
-    for _ in range(7):
+    for _ in range(repeats):
         t = time.perf_counter()
         np.copyto(b, a)
         best = min(best, time.perf_counter() - t)
@@ -363,16 +363,8 @@ def whole_report(cases: list[str], repeat: int) -> None:
 
 def bandwidth_gbs() -> float:
     """Copy bandwidth of this machine: bytes read + written by a 512 MB numpy copy, best of 5."""
-    import numpy as np
-
-    a = np.ones(2**27, np.float32)
-    b = np.empty_like(a)
-    best = 1e9
-    for _ in range(5):
-        t = time.perf_counter()
-        np.copyto(b, a)
-        best = min(best, time.perf_counter() - t)
-    return 2 * a.nbytes / best / 1e9
+    nbytes = 2**29
+    return 2 * nbytes / _copy_floor_s(nbytes, repeats=5) / 1e9
 
 
 def bytes_per_iteration(h: int, w: int, n_offsets: int = 4, itemsize: int = 4) -> int:

@@ -32,7 +32,7 @@ def _wall_with_hole(tilt_conf: float):
 
 def _hole_error(propagation: str, tilt_conf: float, backend: str, full_slope: float = 1.0) -> float:
     d, n, cd, cn, image, K = _wall_with_hole(tilt_conf)
-    # normals fixed: alpha large for the N-step's prior would still refit; one D-step isolates the rule
+    # one iteration: the depth read back is the D-step's (the N-step that follows changes normals only)
     out = _solve_level(d, n, cd, cn, image, K, iterations=1, backend=backend, propagation=propagation,
                        full_slope=full_slope, **LEVEL)[0]
     ring = out[..., 11:21, 11:21][..., [0, -1], :]  # the hole's first and last rows: reached in one step

@@ -21,8 +21,9 @@ Choices this implementation makes where docs/solver.md leaves them open (also in
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -200,32 +201,17 @@ def _solve_level(
     gradient); ``torch`` is the differentiable reference below. ``own=True``: the numba kernels
     may take the maps over as their state (the caller no longer uses them).
     """
-    if backend == "numba":
-        from idnrefine.solver import fast
+    if backend in ("numba", "triton"):
+        if backend == "numba":
+            from idnrefine.solver import fast
 
-        return fast.solve_level_numba(
-            depth,
-            normal,
-            conf_d,
-            conf_n,
-            image,
-            K,
-            iterations=iterations,
-            offsets=offsets,
-            alpha=alpha,
-            sigma_spatial=sigma_spatial,
-            sigma_color=sigma_color,
-            anchor=anchor,
-            decay=decay,
-            affinity=affinity,
-            own=own,
-            propagation=propagation,
-            full_slope=full_slope,
-        )
-    if backend == "triton":
-        from idnrefine.solver import fast_triton
+            # only the numba kernels can take the caller's maps over
+            fused: Callable[..., tuple[Tensor, Tensor, Tensor, Tensor]] = partial(fast.solve_level_numba, own=own)
+        else:
+            from idnrefine.solver import fast_triton  # imports triton: only when asked for
 
-        return fast_triton.solve_level_triton(
+            fused = fast_triton.solve_level_triton
+        return fused(
             depth,
             normal,
             conf_d,
