@@ -22,6 +22,7 @@ from idnrefine.errors import IdnError
 from idnrefine.options import (
     COLMAP_INPUTS,
     DEVICES,
+    FUSION_MAPS,
     LAYOUTS,
     MAP_FORMATS,
     PREDICTORS,
@@ -488,6 +489,13 @@ def refine_cmd(input_path: str, out: str, layout: str, input_: str, input_layout
 @click.option(
     "--min-confidence", type=float, default=_FUSE.min_confidence, show_default=True, help="Skip pixels below it."
 )
+@click.option(
+    "--maps",
+    type=click.Choice(FUSION_MAPS),
+    default=_FUSE.maps,
+    show_default=True,
+    help="refined, or raw: an mvs run's predictions before refinement (its .photometric.bin maps).",
+)
 @device_option
 def fuse_cmd(
     workspace: str,
@@ -497,6 +505,7 @@ def fuse_cmd(
     trunc_voxels: float,
     max_depth: float | None,
     min_confidence: float,
+    maps: str,
     device: str,
 ) -> None:
     """TSDF-fuse an output workspace into a mesh."""
@@ -513,6 +522,7 @@ def fuse_cmd(
             max_depth=max_depth,
             min_confidence=min_confidence,
             device=device,
+            maps=maps,
         ).check()
         s = fuse_workspace(workspace, mesh, options, points_path=points, progress=progress)
     finally:

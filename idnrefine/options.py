@@ -39,6 +39,7 @@ LAYOUTS = ("auto", "colmap", "idn", "deepvideomvs", "scannet", "tum")
 #: what ``idnrefine refine`` reads: COLMAP workspaces, MVSNet-family outputs, OpenMVS depth maps
 REFINE_LAYOUTS = ("auto", "colmap", "mvsnet", "openmvs")
 PREDICTORS = ("auto", "planesweep", "patchmatch", "network")
+FUSION_MAPS = ("refined", "raw")
 
 
 def flag(name: str) -> str:
@@ -359,6 +360,8 @@ class FusionOptions:
         min_confidence: skip pixels whose confidence is below this.
         voxel_pixels: pixel footprints per voxel of the automatic voxel size.
         device: ``auto`` (CUDA where the open3d build has it), ``cpu`` or ``cuda``.
+        maps: ``refined`` (the workspace's refined maps) or ``raw`` (an ``idnrefine mvs`` run's
+            predictions before refinement, its ``.photometric.bin`` maps), to compare the two.
     """
 
     voxel_size: float | None = None
@@ -367,6 +370,7 @@ class FusionOptions:
     min_confidence: float = 0.0
     voxel_pixels: float = 2.0
     device: str = "auto"
+    maps: str = "refined"
 
     def check(self) -> FusionOptions:
         if self.voxel_size is not None:
@@ -377,6 +381,7 @@ class FusionOptions:
         _within("min_confidence", self.min_confidence, 0.0, 1.0)
         _at_least("voxel_pixels", self.voxel_pixels, 1e-6, integer=False)
         _one_of("device", self.device, DEVICES)
+        _one_of("maps", self.maps, FUSION_MAPS)
         return self
 
 

@@ -269,6 +269,18 @@ def _predicted(view: View, pred: dict[str, np.ndarray] | None, out: str) -> View
     return prediction_view(view, pred)
 
 
+def _raw_prediction(target: View, full: View) -> RefineResult:
+    """The predictor's own maps at the image's size (brought up like a result), normals facing the
+    camera: what ``mvs`` writes as COLMAP photometric maps."""
+    from idnrefine import geometry
+    from idnrefine.tensors import map_tensor, matrix_tensor
+
+    n = geometry.face_camera(map_tensor(np.asarray(target.normal)), matrix_tensor(target.K))
+    c = np.clip(np.nan_to_num(np.asarray(target.confidence, np.float32)), 0.0, 1.0)
+    small = RefineResult(target.name, np.asarray(target.depth, np.float32), n[0].permute(1, 2, 0).numpy(), c, c, c, {})
+    return upscale_result(small, target, full)
+
+
 def compute_view(
     job: ViewJob, scene: Scene | None = None, predictions: dict[str, dict[str, np.ndarray]] | None = None
 ) -> tuple[dict, Callable[[], None]]:
@@ -288,6 +300,7 @@ def compute_view(
     target = _working(scene, job.name, o.max_image_size)
     sources = [_working(scene, s, o.max_image_size) for s in job.sources]
     input_depth = full.depth
+    raw: RefineResult | None = None
     if job.source.command == "mvs":
         layout = WorkspaceLayout(job.out)
 
@@ -299,6 +312,7 @@ def compute_view(
         sources = [_predicted(s, pred(s.name), job.out) for s in sources]
         d0 = np.asarray(target.depth)
         input_depth = cv2.resize(d0, (full.width, full.height), interpolation=cv2.INTER_NEAREST)
+        raw = _raw_prediction(target, full)
     res: RefineResult = refine_view(
         target, sources, consistency=job.consistency, solver=o.solver, device=o.device, max_memory_bytes=o.max_memory
     )
@@ -317,6 +331,8 @@ def compute_view(
 
     def write() -> None:
         ow = OutputWorkspace(job.out, overwrite=o.overwrite, depth_scale=job.depth_scale)
+        if raw is not None:  # before write_view: its preview marks the view done
+            ow.write_raw(job.name, raw.depth, raw.normal, raw.confidence)
         ow.write_view(
             job.name, up.depth, up.normal, up.confidence, formats=o.formats, input_depth=input_depth, image=full.image
         )
@@ -572,6 +588,10 @@ def run_views(
         )
         if o.input_layout:
             summary["input_layout"] = write_input_layout(scene, ow.root, targets)
+        if (scene.points is None or len(scene.points) == 0) and summary.get("refined"):
+            # a posed folder has no SfM points, and COLMAP's stereo_fusion picks each image's
+            # neighbours by the points they share: make them from the refined maps
+            summary["sparse_points"] = ow.add_points_from_maps()
     summary["unusable"] = unusable
     summary["seconds"] = round(time.perf_counter() - t0, 3)
     ow.write_summary(summary)

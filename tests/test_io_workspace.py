@@ -173,3 +173,24 @@ def test_png_range_limits_only_the_png_copy(tmp_path, synthetic_plane_scene):
     np.testing.assert_array_equal(colmap_dense.read_array(paths["confidence"]), v.confidence)
     png = load_map(paths["depth_png"], kind="depth", depth_scale=1000.0)
     assert (png[0, :5] == 0).all() and np.allclose(png[1:], depth[1:], atol=1e-3)
+
+
+def test_raw_maps_round_trip_and_absent_raw_maps_are_one_error(tmp_path, synthetic_plane_scene):
+    scene = synthetic_plane_scene(n_views=3)
+    write_all(tmp_path / "o", scene)
+    with pytest.raises(IdnError, match="no photometric"):
+        read_output_workspace(tmp_path / "o", map_type="photometric")
+    ow = OutputWorkspace(tmp_path / "o")
+    v = scene.views[0]
+    raw_depth = np.where(np.arange(v.width)[None] % 2 == 0, v.depth, 0).astype(np.float32)  # holes stay holes
+    conf = np.full(v.depth.shape, 0.25, np.float32)
+    paths = ow.write_raw(v.name, raw_depth, v.normal, conf)
+    assert paths["depth"].name == f"{v.name}.photometric.bin" and paths["confidence"].parent.name == "confidence_maps"
+    back = read_output_workspace(tmp_path / "o", map_type="photometric")
+    assert [x.name for x in back.views] == [v.name] and back.meta["map_type"] == "photometric"
+    np.testing.assert_array_equal(back.views[0].depth, raw_depth)
+    np.testing.assert_array_equal(back.views[0].confidence, conf)
+    # the refined maps are untouched
+    np.testing.assert_allclose(read_output_workspace(tmp_path / "o", images=[v.name]).views[0].depth, v.depth)
+    with pytest.raises(ValueError, match="map_type"):
+        ow.depth_path(v.name, "filtered")

@@ -8,13 +8,14 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pycolmap
 import pytest
 from click.testing import CliRunner
 
 from idnrefine.cli import main
 from idnrefine.demo.scene import make_demo_scene
 from idnrefine.io.posed import write_idn_folder
-from idnrefine.io.workspace import read_output_workspace
+from idnrefine.io.workspace import WorkspaceLayout, read_output_workspace
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +55,23 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     assert ev["mean"]["abs_rel"] < 0.08 and ev["mean"]["delta1"] > 0.85, ev["mean"]
     _run(["fuse", str(out), "-o", str(tmp_path / "mesh.ply"), "--device", "cpu"])
     assert (tmp_path / "mesh.ply").stat().st_size > 1000
+    # the predictor's raw maps are COLMAP photometric maps beside the refined (geometric) ones:
+    # exactly the cached prediction, holes and all, which COLMAP's fusion and ours both read
+    raw = read_output_workspace(out, map_type="photometric")
+    lay = WorkspaceLayout(out)
+    for v, r in zip(ws.views, raw.views):
+        pred = lay.load_prediction(v.name)
+        assert np.array_equal(r.depth, np.where(np.isfinite(pred["depth"]) & (pred["depth"] > 0), pred["depth"], 0))
+        assert np.allclose(r.confidence, np.clip(pred["confidence"], 0, 1))
+        h, w = r.depth.shape
+        rays = np.stack([*np.meshgrid(np.arange(w), np.arange(h)), np.ones((h, w))], -1) @ np.linalg.inv(r.K).T
+        facing = np.einsum("hwc,hwc->hw", r.normal, rays) <= 1e-6
+        assert np.allclose(np.linalg.norm(r.normal, axis=-1), 1, atol=1e-4) and facing.all()
+        assert not np.array_equal(r.depth, v.depth)  # the solver changed it
+    (tmp_path / "fused").mkdir()
+    assert pycolmap.stereo_fusion(str(tmp_path / "fused"), str(out), input_type="photometric").num_points3D() > 500
+    _run(["fuse", str(out), "-o", str(tmp_path / "raw.mesh.ply"), "--maps", "raw", "--device", "cpu"])
+    assert json.loads((tmp_path / "raw.mesh.json").read_text())["maps"] == "raw"
     # resume: nothing is redone
     r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "2", "--device", "cpu",
               "--iterations", "3"])

@@ -318,10 +318,13 @@ def fuse_workspace(
     mesh_path = Path(mesh_path)
     if mesh_path.suffix.lower() != ".ply":
         raise IdnError("mesh must be written as .ply", mesh_path)
-    scene = read_output_workspace(root, images=images)
+    o = with_overrides(options, FusionOptions, overrides).check()
+    maps = o.maps
+    # "raw": an mvs run's predictions, which it writes as COLMAP photometric maps
+    scene = read_output_workspace(root, images=images, map_type="photometric" if maps == "raw" else "geometric")
     if not scene.views:
         raise IdnError("output workspace has no refined views to fuse", root)
-    mesh, cloud, p = fuse_scene(scene, options, progress=progress, **overrides)
+    mesh, cloud, p = fuse_scene(scene, o, progress=progress)
     nv, nt = len(mesh.vertices), len(mesh.triangles)
     if nv == 0:
         raise IdnError("fusion produced an empty mesh (try a larger --voxel-size or a lower --min-confidence)", root)
@@ -340,6 +343,7 @@ def fuse_workspace(
         "mesh": str(mesh_path),
         "points": None if points_path is None else str(points_path),
         "views": len(scene.views),
+        "maps": maps,
         "vertices": int(nv),
         "triangles": int(nt),
         "point_count": int(len(cloud.points)),

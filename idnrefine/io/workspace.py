@@ -9,6 +9,8 @@
       stereo/depth_maps/NAME.geometric.bin   refined depth (camera z), COLMAP array
       stereo/normal_maps/NAME.geometric.bin  refined normals (camera frame, facing the camera)
       stereo/confidence_maps/NAME.bin        confidence in [0, 1]
+      stereo/{depth,normal,confidence}_maps/NAME.photometric.bin   ``idnrefine mvs``: the predictor's
+                                           raw maps before refinement (COLMAP's photometric maps)
       maps/NAME.{depth,normal,confidence}.{png,exr,npy,pfm}   optional copies (``formats=``)
       maps/format.json                     the PNG depth scale
       previews/NAME.png                    strip: image | input depth | depth | normal | confidence
@@ -19,7 +21,8 @@
 :class:`WorkspaceLayout` names every one of these paths and reads back what the workspace itself
 wrote (the format note, the summary, cached predictions); :class:`OutputWorkspace` writes them.
 
-``pycolmap.stereo_fusion(out, ROOT, input_type="geometric")`` runs on it unchanged. COLMAP's
+``pycolmap.stereo_fusion(out, ROOT, input_type="geometric")`` runs on it unchanged (on the refined
+maps; ``input_type="photometric"`` fuses an ``mvs`` run's raw predictions). COLMAP's
 fusion picks the neighbours of each image from the sparse points they share, so ``sparse/``
 carries the Scene's points with their tracks (observations are the projections of the points);
 a Scene without points (posed folders) gets points made from the views' input ``depth``
@@ -127,6 +130,16 @@ def points_from_depth(
     return pts, ids
 
 
+#: the map types of an output workspace: ``geometric`` (refined), ``photometric`` (``mvs``'s raw maps)
+MAP_TYPES = ("geometric", "photometric")
+
+
+def _map_type(map_type: str) -> str:
+    if map_type not in MAP_TYPES:
+        raise ValueError(f"map_type must be one of {MAP_TYPES}, got {map_type!r}")
+    return map_type
+
+
 class WorkspaceLayout:
     """The paths of an output workspace (module docstring) and what it reads back of its own.
 
@@ -144,14 +157,16 @@ class WorkspaceLayout:
     def image_path(self, name: str) -> Path:
         return self._at("images", name)
 
-    def depth_path(self, name: str) -> Path:
-        return self._at("stereo", "depth_maps", f"{name}.geometric.bin")
+    # COLMAP's names: "geometric" maps are the refined ones, "photometric" the predictor's raw ones
+    def depth_path(self, name: str, map_type: str = "geometric") -> Path:
+        return self._at("stereo", "depth_maps", f"{name}.{_map_type(map_type)}.bin")
 
-    def normal_path(self, name: str) -> Path:
-        return self._at("stereo", "normal_maps", f"{name}.geometric.bin")
+    def normal_path(self, name: str, map_type: str = "geometric") -> Path:
+        return self._at("stereo", "normal_maps", f"{name}.{_map_type(map_type)}.bin")
 
-    def confidence_path(self, name: str) -> Path:
-        return self._at("stereo", "confidence_maps", f"{name}.bin")
+    def confidence_path(self, name: str, map_type: str = "geometric") -> Path:
+        suffix = "" if _map_type(map_type) == "geometric" else ".photometric"
+        return self._at("stereo", "confidence_maps", f"{name}{suffix}.bin")
 
     def preview_path(self, name: str, what: str | None = None) -> Path:
         return self._at("previews", f"{name}.png" if what is None else f"{name}.{what}.png")
@@ -387,6 +402,29 @@ class OutputWorkspace(WorkspaceLayout):
         return pycolmap.Reconstruction(str(self.root / "sparse")).num_points3D()
 
     # --------------------------------------------------------------------------- views
+    def write_raw(self, name: str, depth: np.ndarray, normal: np.ndarray, confidence: np.ndarray) -> dict:
+        """Write an ``mvs`` prediction's raw maps as COLMAP photometric maps (before ``write_view``,
+        whose preview marks the view done), so COLMAP's ``stereo_fusion --input_type photometric``
+        and ``idnrefine fuse --maps raw`` run on the unrefined depth too.
+
+        Args:
+            name: the view name; depth ``(H, W)``, normal ``(H, W, 3)``, confidence ``(H, W)`` at the
+                image's size (conventions of :meth:`write_view`).
+        Returns:
+            ``{"depth", "normal", "confidence": Path}``.
+        """
+        d, n, c = clean(depth, "depth"), clean(normal, "normal"), clean(confidence, "confidence")
+        if d.ndim != 2 or n.shape != d.shape + (3,) or c.shape != d.shape:
+            raise ValueError(f"maps must be (H,W), (H,W,3), (H,W); got {d.shape}, {n.shape}, {c.shape}")
+        paths = {
+            "depth": self.depth_path(name, "photometric"),
+            "normal": self.normal_path(name, "photometric"),
+            "confidence": self.confidence_path(name, "photometric"),
+        }
+        for key, arr in (("depth", d), ("normal", n), ("confidence", c)):
+            colmap_dense.write_array(paths[key], arr)
+        return paths
+
     def write_view(
         self,
         name: str,
@@ -505,12 +543,14 @@ class OutputWorkspace(WorkspaceLayout):
             os.close(fd)
 
 
-def read_output_workspace(root: str | Path, images: Sequence[str] | None = None) -> Scene:
+def read_output_workspace(root: str | Path, images: Sequence[str] | None = None, map_type: str = "geometric") -> Scene:
     """Read an output workspace back: views with refined ``depth``, ``normal``, ``confidence``.
 
     Args:
         root: a folder written by :class:`OutputWorkspace`.
         images: names to read (default: every image in the model that has a depth map).
+        map_type: ``geometric`` (the refined maps) or ``photometric`` (an ``mvs`` run's raw
+            predictions, :meth:`OutputWorkspace.write_raw`).
     Returns:
         Scene (views sorted by name with image, K, pose, point_ids, maps); ``meta["input"]`` is
         ``"output"``. A view without a confidence map gets ``confidence`` None.
@@ -523,22 +563,25 @@ def read_output_workspace(root: str | Path, images: Sequence[str] | None = None)
         from idnrefine.io.colmap import find_model, load_reconstruction
 
         rec = load_reconstruction(find_model(root))
-        images = sorted(im.name for im in rec.images.values() if ws.depth_path(im.name).is_file())
+        images = sorted(im.name for im in rec.images.values() if ws.depth_path(im.name, map_type).is_file())
         if not images:
-            raise IdnError("no refined depth maps in stereo/depth_maps", root / "stereo" / "depth_maps")
+            what = "refined" if map_type == "geometric" else f"{map_type} (raw mvs)"
+            raise IdnError(f"no {what} depth maps in stereo/depth_maps", root / "stereo" / "depth_maps")
     scene, _ = _model_views(root, images, require_points=False)
-    scene.meta.update({"input": "output", "map_type": "geometric"})
+    scene.meta.update({"input": "output", "map_type": map_type})
     for v in scene.views:
         hw = v.image.shape[:2]
-        dp = ws.depth_path(v.name)
+        dp = ws.depth_path(v.name, map_type)
+        if not dp.is_file():
+            raise IdnError(f"no {map_type} depth map for image {v.name!r}", dp)
         v.depth = clean(colmap_dense.read_array(dp), "depth")
         check_shape(v.depth, hw, dp, "depth map")
-        v.normal = read_normal_map(ws.normal_path(v.name), v.K, hw)
-        cp = ws.confidence_path(v.name)
+        v.normal = read_normal_map(ws.normal_path(v.name, map_type), v.K, hw)
+        cp = ws.confidence_path(v.name, map_type)
         if cp.is_file():
             v.confidence = clean(colmap_dense.read_array(cp), "confidence")
             check_shape(v.confidence, hw, cp, "confidence map")
-        v.meta.update({"input": "output", "map_type": "geometric"})
+        v.meta.update({"input": "output", "map_type": map_type})
     return scene
 
 
