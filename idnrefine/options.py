@@ -117,6 +117,9 @@ class SolverOptions:
             flat; docs/solver.md).
         full_slope_confidence: with ``blend``, the normal confidence from which a neighbour lends
             its plane's whole slope.
+        mean: what the D-step's weighted mean averages: ``depth`` (the paper) or ``inverse``
+            depth (a weighted harmonic mean: inverse depth is affine in the image along a plane;
+            docs/solver.md).
     """
 
     iterations: int = 10
@@ -132,6 +135,7 @@ class SolverOptions:
     backend: str = "auto"
     propagation: str = "plane"
     full_slope_confidence: float = 1.0
+    mean: str = "depth"
 
     def check(self) -> SolverOptions:
         _at_least("iterations", self.iterations, 1)
@@ -148,6 +152,7 @@ class SolverOptions:
         _one_of("backend", self.backend, SOLVER_BACKENDS)
         _one_of("propagation", self.propagation, ("plane", "blend"))
         _within("full_slope_confidence", self.full_slope_confidence, 1e-6, 1.0)
+        _one_of("mean", self.mean, ("depth", "inverse"))
         return self
 
 
@@ -161,7 +166,10 @@ class SolverOptions:
 #: network-style 0.145 -> 0.129; ``full_slope_confidence`` 0.5: 0.122 / 0.142 / 0.102 / 0.131, 0.25
 #: worse again). It costs the synthetic demo, whose plane-fit normals are right but not fully
 #: trusted: Abs Rel 0.0020 -> 0.0043 (0.5: 0.0029), still half the input's 0.0083.
-RUN_SOLVER = SolverOptions(anchor="initial", propagation="blend")
+#: ``mean="inverse"`` (the D-step averages inverse depth, the plane's own mean) likewise, tuning split,
+#: Abs Rel depth -> inverse: SGBM filtered 0.117 -> 0.115, speckled 0.137 -> 0.136, SfM points
+#: 0.103 -> 0.098, mvs 0.196 -> 0.186, network-style 0.129 -> 0.126; the demo unchanged (0.0043).
+RUN_SOLVER = SolverOptions(anchor="initial", propagation="blend", mean="inverse")
 
 
 # ---------------------------------------------------------------------------------- consistency

@@ -73,10 +73,10 @@ def _close(ref, out, depth_rtol, normal_atol, conf_atol):
 
 @pytest.mark.parametrize("scene", list(SCENES))
 @pytest.mark.parametrize("anchor", ["current", "initial"])
-@pytest.mark.parametrize("propagation", ["plane", "blend"])
-def test_level_float32_matches_torch(scene, anchor, propagation):
+@pytest.mark.parametrize("propagation,mean", [("plane", "depth"), ("blend", "depth"), ("blend", "inverse")])
+def test_level_float32_matches_torch(scene, anchor, propagation, mean):
     d, n, cd, cn, image, K = _batch([SCENES[scene]()], torch.float32)
-    kw = dict(LEVEL, iterations=4, anchor=anchor, propagation=propagation)
+    kw = dict(LEVEL, iterations=4, anchor=anchor, propagation=propagation, mean=mean)
     ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
     out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
     _close(ref, out, 1e-4, 1e-4, 1e-4)
@@ -88,8 +88,9 @@ def test_level_float64_batch_general_K_is_exact():
     a, b = _realish(2), _realish(5)
     b = (b[0], b[1] * np.array([[1.1, 1, 1], [1, 0.9, 1], [1, 1, 1]]), *b[2:])
     d, n, cd, cn, image, K = _batch([a, b], torch.float64)
-    for anchor, propagation in (("current", "plane"), ("initial", "plane"), ("initial", "blend")):
-        kw = dict(LEVEL, iterations=3, anchor=anchor, propagation=propagation)
+    for anchor, propagation, mean in (("current", "plane", "depth"), ("initial", "plane", "inverse"),
+                                      ("initial", "blend", "depth"), ("initial", "blend", "inverse")):
+        kw = dict(LEVEL, iterations=3, anchor=anchor, propagation=propagation, mean=mean)
         ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
         out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
         _close(ref, out, 1e-10, 1e-10, 1e-10)
@@ -195,15 +196,16 @@ def test_downsample_kernel_matches_pyramid(dtype, tol):
     assert (ref[3] == 0).any()
 
 
-@pytest.mark.parametrize("anchor,propagation", [("current", "plane"), ("initial", "plane"), ("initial", "blend")])
-def test_full_pyramid_solve_matches_torch(anchor, propagation):
+@pytest.mark.parametrize("anchor,propagation,mean", [("current", "plane", "depth"), ("initial", "plane", "depth"),
+                                                    ("initial", "blend", "depth"), ("initial", "blend", "inverse")])
+def test_full_pyramid_solve_matches_torch(anchor, propagation, mean):
     """Through ``solve()`` (pyramid, estimated normals) on sparse input. In float32 the torch path
     itself is ~1e-4 from float64 here (the 2x2 fits of sparse pyramids are ill-conditioned), so the
     float32 fast path is checked against float64 torch, and float64 against float64."""
     image, K, depth, _, _ = four_planes(128, f=128.0, seed=0)
     keep = np.random.default_rng(0).random(depth.shape) < 0.01
     sparse = np.where(keep, depth, 0.0)
-    kw = dict(anchor=anchor, propagation=propagation)
+    kw = dict(anchor=anchor, propagation=propagation, mean=mean)
     ref = solve(sparse, None, image, K, keep.astype(float), backend="torch", **kw)
     f64 = solve(sparse, None, image, K, keep.astype(float), backend="numba", **kw)
     f32 = solve(sparse.astype(np.float32), None, image, K, keep.astype(np.float32), backend="numba", **kw)

@@ -24,15 +24,16 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.cuda
 @pytest.mark.skipif(not (torch.cuda.is_available() and fast_triton.HAVE_TRITON), reason="needs CUDA and triton")
 @pytest.mark.parametrize("scene", ["noisy_planes", "sparse", "realish"])
-@pytest.mark.parametrize("anchor,propagation", [("current", "plane"), ("initial", "plane"), ("initial", "blend")])
-def test_triton_level_matches_torch_on_cuda(scene, anchor, propagation):
+@pytest.mark.parametrize("anchor,propagation,mean", [("current", "plane", "depth"), ("initial", "plane", "depth"),
+                                                    ("initial", "blend", "depth"), ("initial", "blend", "inverse")])
+def test_triton_level_matches_torch_on_cuda(scene, anchor, propagation, mean):
     sys.path.insert(0, str(Path(__file__).parent))
     import test_fast_level as T
 
     from idnrefine.solver.solve import _solve_level
 
     d, n, cd, cn, image, K = (x.cuda() for x in T._batch([T.SCENES[scene]()], torch.float32))
-    kw = dict(T.LEVEL, iterations=4, anchor=anchor, propagation=propagation, full_slope=0.5)
+    kw = dict(T.LEVEL, iterations=4, anchor=anchor, propagation=propagation, full_slope=0.5, mean=mean)
     ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
     out = _solve_level(d, n, cd, cn, image, K, backend="triton", **kw)
     T._close(ref, out, 1e-4, 1e-4, 1e-4)
@@ -66,8 +67,8 @@ def test_triton_kernels_under_the_cpu_interpreter():
         for make in (lambda: T._noisy_planes(24), T._realish):
             d, n, cd, cn, image, K = T._batch([make()], torch.float32)
             d, n, cd, cn, image = (x[..., :24, :28].contiguous() for x in (d, n, cd, cn, image))
-            for anchor in ("current", "initial"):
-                kw = dict(T.LEVEL, iterations=2, anchor=anchor)
+            for anchor, mean in (("current", "depth"), ("initial", "depth"), ("initial", "inverse")):
+                kw = dict(T.LEVEL, iterations=2, anchor=anchor, mean=mean)
                 ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
                 out = _solve_level(d, n, cd, cn, image, K, backend="triton", **kw)
                 T._close(ref, out, 1e-4, 1e-4, 1e-4)

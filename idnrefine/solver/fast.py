@@ -173,13 +173,14 @@ def _d_kernel(
     ratio_max,
     conf_eps,
     blend,
+    inverse,
     out_d,
     out_cd,
 ):
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
 
     ``blend`` > 0: ``propagation="blend"`` with that full-slope confidence (``steps.d_step``), 0: the
-    paper's plane propagation.
+    paper's plane propagation. ``inverse``: ``mean="inverse"``, the weighted mean of inverse depths.
 
     Per row, neighbours outer and pixels inner: the inner loop streams contiguous 0-based row
     slices without bounds tests (each neighbour's valid x-range is cut in advance) and without
@@ -229,7 +230,8 @@ def _d_kernel(
             rz[x] = qz
             lim[x] = -plane_eps * math.sqrt(max(qx * qx + qy * qy + qz * qz, 1e-20))
             a_c = alpha * np.float64(ac[y, x])
-            num[x] = a_c * np.float64(ad[y, x])
+            a_d = np.float64(ad[y, x])
+            num[x] = a_c * ((1.0 / a_d if a_d > 0.0 else 0.0) if inverse else a_d)
             den[x] = a_c
         for k in range(nk):
             exists, dx, yj, x0, x1, c, ay, ao = _span(k, y, h, w, dys, dxs, ach, aat)
@@ -283,10 +285,16 @@ def _d_kernel(
                 wv = cw if ok else zero
                 fb = cw if (has_j & (ok ^ True)) else zero
                 ca = c_dj * a
-                NUM[i] += wv * (d_j * eff)
+                val = d_j * eff
+                if inverse:  # loop-invariant: LLVM unswitches it; the selects keep 1/0 out
+                    val = one / (val if ok else one)
+                    d_v = one / (d_j if has_j else one)
+                else:
+                    d_v = d_j
+                NUM[i] += wv * val
                 DEN[i] += wv
                 VO[i] += ca if wv > zero else zero
-                FN[i] += fb * d_j
+                FN[i] += fb * d_v
                 FD[i] += fb
                 FV[i] += ca if fb > zero else zero
                 TO[i] += a
@@ -294,13 +302,17 @@ def _d_kernel(
         # error_model="numpy"), so that it vectorises too
         for x in range(w):
             d_i = np.float64(depth[y, x])
+            nm = np.float64(num[x])
             dn = np.float64(den[x])
+            fn = np.float64(fb_num[x])
             fd = np.float64(fb_den[x])
+            if inverse:  # weights over weighted inverse depths
+                nm, dn, fn, fd = dn, nm, fd, fn
             tt = np.float64(total[x])
-            has = dn > 0.0
+            has = (dn > 0.0) & (nm > 0.0) if inverse else dn > 0.0
             use_fb = (has ^ True) & (d_i <= 0.0) & (fd > 0.0)
-            new = np.float64(num[x]) / (dn if has else 1.0) if has else d_i
-            new = np.float64(fb_num[x]) / (fd if use_fb else 1.0) if use_fb else new
+            new = nm / (dn if has else 1.0) if has else d_i
+            new = fn / (fd if use_fb else 1.0) if use_fb else new
             v = 0.1 * np.float64(fb_vouch[x]) if use_fb else np.float64(vouch[x])
             sup = v / (tt if tt > 0.0 else 1.0) if tt > 0.0 else 0.0
             sup = decay * min(max(sup, 0.0), 1.0)
@@ -905,6 +917,7 @@ def solve_level_numba(
     own: bool = False,
     propagation: str = "plane",
     full_slope: float = 1.0,
+    mean: str = "depth",
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the numba kernels (CPU, no gradient). Same arguments, same results.
 
@@ -976,6 +989,7 @@ def solve_level_numba(
                     MAX_DEPTH_RATIO,
                     CONF_EPS,
                     full_slope if propagation == "blend" else 0.0,
+                    mean == "inverse",
                     d_next,
                     cd_next,
                 )

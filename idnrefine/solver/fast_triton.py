@@ -112,13 +112,17 @@ if HAVE_TRITON:
         out_d,
         out_cd,
         BLOCK: tl.constexpr,
+        INVERSE: tl.constexpr,
     ):
         p, m, y, x, HW = _pixel_block(H, W, BLOCK)
         k00, k01, k02, k10, k11, k12, k20, k21, k22 = _load_kinv(kinv)
         rx, ry, rz = _ray(k00, k01, k02, k10, k11, k12, k20, k21, k22, x.to(tl.float32), y.to(tl.float32))
         lim = -plane_eps * tl.sqrt(tl.maximum(rx * rx + ry * ry + rz * rz, 1e-20))
         a_c = alpha * tl.load(ac + p, mask=m, other=0.0)
-        num = a_c * tl.load(ad + p, mask=m, other=0.0)
+        a_d = tl.load(ad + p, mask=m, other=0.0)
+        if INVERSE:  # mean="inverse": the weighted mean of inverse depths (steps.d_step)
+            a_d = tl.where(a_d > 0.0, 1.0 / tl.where(a_d > 0.0, a_d, 1.0), 0.0)
+        num = a_c * a_d
         den = a_c
         vouch = tl.zeros([BLOCK], dtype=tl.float32)
         total = tl.zeros([BLOCK], dtype=tl.float32)
@@ -152,15 +156,25 @@ if HAVE_TRITON:
             wv = tl.where(ok, cw, 0.0)
             fb = tl.where(has_j & (~ok), cw, 0.0)
             ca = c_dj * a
-            num += wv * (d_j * ratio)
+            val = d_j * ratio
+            d_v = d_j
+            if INVERSE:
+                val = 1.0 / tl.where(ok, val, 1.0)
+                d_v = 1.0 / tl.where(has_j, d_j, 1.0)
+            num += wv * val
             den += wv
             vouch += tl.where(wv > 0.0, ca, 0.0)
-            fb_num += fb * d_j
+            fb_num += fb * d_v
             fb_den += fb
             fb_vouch += tl.where(fb > 0.0, ca, 0.0)
             total += a
         d_i = tl.load(depth + p, mask=m, other=0.0)
-        has = den > 0.0
+        if INVERSE:  # weights over weighted inverse depths
+            num, den = den, num
+            fb_num, fb_den = fb_den, fb_num
+            has = (den > 0.0) & (num > 0.0)
+        else:
+            has = den > 0.0
         new = tl.where(has, num / tl.where(has, den, 1.0), d_i)
         use_fb = (~has) & (d_i <= 0.0) & (fb_den > 0.0)
         new = tl.where(use_fb, fb_num / tl.where(use_fb, fb_den, 1.0), new)
@@ -305,6 +319,7 @@ def solve_level_triton(
     affinity: Tensor | None = None,
     propagation: str = "plane",
     full_slope: float = 1.0,
+    mean: str = "depth",
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``solve._solve_level`` with the Triton kernels (float32, no gradient); arguments as there.
 
@@ -362,6 +377,7 @@ def solve_level_triton(
                 d_next,
                 cd_next,
                 BLOCK=BLOCK,
+                INVERSE=mean == "inverse",
             )
             d, d_next = d_next, d
             cd, cd_next = cd_next, cd

@@ -194,6 +194,7 @@ def _solve_level(
     own: bool = False,
     propagation: str = "plane",
     full_slope: float = 1.0,
+    mean: str = "depth",
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     """``iterations`` D-step/N-step pairs at one resolution. All maps ``(B, C, H, W)``.
 
@@ -228,6 +229,7 @@ def _solve_level(
             affinity=affinity,
             propagation=propagation,
             full_slope=full_slope,
+            mean=mean,
         )
     if affinity is None:
         affinity = bilateral_affinity(image, offsets, sigma_spatial, sigma_color)
@@ -236,7 +238,7 @@ def _solve_level(
     for _ in range(iterations):
         ad, ac = (depth, conf_d) if anchor == "current" else (d0, cd0)
         depth, sup_d = d_step(
-            depth, normal, conf_d, conf_n, ad, ac, r, K, affinity, offsets, alpha, propagation, full_slope
+            depth, normal, conf_d, conf_n, ad, ac, r, K, affinity, offsets, alpha, propagation, full_slope, mean
         )
         conf_d = _evolve(conf_d, decay * sup_d, depth > 0)
         an, anc = (normal, conf_n) if anchor == "current" else (n0, cn0)
@@ -312,6 +314,7 @@ def solve_torch(
         backend=backend,
         propagation=opt.propagation,
         full_slope=opt.full_slope_confidence,
+        mean=opt.mean,
     )
 
     # level 0 is the input resolution. Estimated normals are fitted on every level, where pooled

@@ -73,6 +73,7 @@ def d_step(
     alpha: float,
     propagation: str = "plane",
     full_slope: float = 1.0,
+    mean: str = "depth",
 ) -> tuple[Tensor, Tensor]:
     """D-step: depth from the data term and the neighbours' planes (normals fixed).
 
@@ -84,6 +85,10 @@ def d_step(
     slope as its normal is trusted,
     so a neighbour with an unsure normal lends its depth flat instead of lending nothing (and its
     wrong slope is not extrapolated across a hole; docs/solver.md).
+    ``mean="inverse"``: the same weights average inverse depths (a weighted harmonic mean,
+    ``d_i ← Σ w / Σ (w / d)``): inverse depth is affine in the image along a plane, so this is
+    the mean that interpolates planes, and where surfaces at different depths meet in a hole it
+    does not float the fill out to a depth between them weighted by how far they are (docs/solver.md).
 
     Args:
         depth, conf_d, conf_n, anchor_depth, anchor_conf: ``(B, 1, H, W)``.
@@ -94,7 +99,14 @@ def d_step(
         neighbours vouch for the pixel. (Not ``c_d c_n``: with the product, a region of filled
         pixels of confidence ``c`` would support only ``c²`` and confidence would collapse.)
     """
-    num = alpha * anchor_conf * anchor_depth
+    inverse = mean == "inverse"
+
+    def value(d: Tensor) -> Tensor:  # what is averaged: depth, or inverse depth (0 where no depth)
+        if not inverse:
+            return d
+        return torch.where(d > 0, 1.0 / torch.where(d > 0, d, torch.ones_like(d)), torch.zeros_like(d))
+
+    num = alpha * anchor_conf * value(anchor_depth)
     den = alpha * anchor_conf
     blend = propagation == "blend"
     c_prod = conf_d if blend else conf_d * conf_n
@@ -113,15 +125,17 @@ def d_step(
         cw = shift(c_prod, dy, dx) * aff
         w = torch.where(ok, cw, torch.zeros_like(aff))
         fb = torch.where(~ok & (d_j > 0), cw, torch.zeros_like(aff))
-        fb_num = fb_num + fb * d_j
+        fb_num = fb_num + fb * value(d_j)
         fb_den = fb_den + fb
         fb_vouch = fb_vouch + torch.where(fb > 0, shift(conf_d, dy, dx) * aff, torch.zeros_like(aff))
-        num = num + w * d_ji
+        num = num + w * value(d_ji)
         den = den + w
         # only neighbours that actually moved the depth vouch for it
         vouch = vouch + torch.where(w > 0, shift(conf_d, dy, dx) * aff, torch.zeros_like(aff))
         total = total + aff
-    has = den > 0
+    if inverse:  # the mean of inverse depths, inverted: weights over weighted inverses
+        num, den, fb_num, fb_den = den, num, fb_den, fb_num
+    has = (den > 0) & (num > 0) if inverse else den > 0
     new = torch.where(has, num / torch.where(has, den, torch.ones_like(den)), depth)
     use_fb = ~has & (depth <= 0) & (fb_den > 0)
     new = torch.where(use_fb, fb_num / torch.where(use_fb, fb_den, torch.ones_like(fb_den)), new)

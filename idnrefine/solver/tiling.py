@@ -197,6 +197,7 @@ def solve_tiled(
         backend=backend,
         propagation=opt.propagation,
         full_slope=opt.full_slope_confidence,
+        mean=opt.mean,
     )
 
     pyramid: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor] | None] = []
