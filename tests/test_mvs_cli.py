@@ -101,6 +101,12 @@ def test_mvs_hololens_frames(hololens, tmp_path):
     ratio = np.maximum(d[m] / gt[m], gt[m] / d[m])
     # a loose sanity bound for 2 frames at half size (the benchmark measures quality)
     assert (ratio < 1.25).mean() > 0.6
+    # the raw prediction too is written at the input's size (read_output_workspace checks the shapes)
+    raw = read_output_workspace(out, map_type="photometric").view("00104.png")
+    assert raw.depth.shape == d.shape == (360, 540)
+    m = (gt > 0) & (raw.depth > 0)
+    assert (np.maximum(raw.depth[m] / gt[m], gt[m] / raw.depth[m]) < 1.25).mean() > 0.4
+    assert s["sparse_points"] > 100  # a posed folder: points made from the refined maps
 
 
 def _fails(args: list[str], expect: str) -> None:
