@@ -195,6 +195,10 @@ class ConsistencyOptions:
         min_angle_deg: smallest triangulation angle for a source view to be selected.
         adaptive_tau: widen ``tau`` per view to the views' own disagreement (a multiple of their
             median relative disagreement, at most 10 %; ``confidence.geometric.estimate_tau``).
+        spread_tau: the output confidence is the solver's times ``exp(-σ / spread_tau)``, ``σ`` the
+            spread of the refined log depth over a window (``confidence.spread``); 0: the solver's
+            alone. The depth is not changed.
+        spread_window: that window's side as a fraction of the long image side.
     """
 
     tau: float = 0.02
@@ -205,6 +209,8 @@ class ConsistencyOptions:
     judge_normals: bool = True
     min_angle_deg: float = 1.0
     adaptive_tau: bool = False
+    spread_tau: float = 0.05
+    spread_window: float = 0.04
 
     def check(self) -> ConsistencyOptions:
         _at_least("tau", self.tau, 1e-9, integer=False)
@@ -213,6 +219,8 @@ class ConsistencyOptions:
         _within("unobserved", self.unobserved, 0.0, 1.0)
         _within("min_confidence", self.min_confidence, 0.0, 1.0)
         _within("min_angle_deg", self.min_angle_deg, 0.0, 90.0)
+        _at_least("spread_tau", self.spread_tau, 0.0, integer=False)
+        _within("spread_window", self.spread_window, 1e-3, 1.0)
         return self
 
 

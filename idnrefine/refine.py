@@ -17,6 +17,7 @@ import torch
 
 from idnrefine import geometry
 from idnrefine.confidence.hybrid import view_confidence
+from idnrefine.confidence.spread import spread_confidence
 from idnrefine.errors import IdnError
 from idnrefine.options import COLMAP_CONSISTENCY, RUN_SOLVER, ConsistencyOptions, SolverOptions
 from idnrefine.records import RefineResult, View
@@ -81,7 +82,8 @@ def refine_view(
     geometric: bool | None = None,
     max_memory_bytes: int | None = None,
 ) -> RefineResult:
-    """Hybrid confidence against ``sources``, then the depth-normal solver.
+    """Hybrid confidence against ``sources``, then the depth-normal solver; the output confidence
+    is the solver's times the refined depth's spread factor (``confidence.spread``).
 
     Args:
         view: target with ``depth`` (``normal``, ``confidence`` optional), ``image``, ``K``, pose.
@@ -125,6 +127,8 @@ def refine_view(
     conf_n = res.confidence_normal[0, 0].float().cpu().numpy()
     filled_by_solver = float(np.mean(np.isfinite(depth) & (depth > 0)))
     depth, normal, conf_d = fill_nearest(depth, normal, conf_d)
+    if opt.spread_tau > 0:  # errors gather where the output's depth changes (confidence.spread)
+        conf_d = conf_d * spread_confidence(depth, opt.spread_window, opt.spread_tau)
     valid_in = np.isfinite(view.depth) & (view.depth > 0)
     c_in = c_d[0, 0].cpu().numpy()
     stats = {
