@@ -133,12 +133,24 @@ def half_ratio(err: np.ndarray, conf: np.ndarray) -> float:
     return float(curve_half / rest) if rest > 0 else math.nan
 
 
+#: texture-less: the grey image's standard deviation over a 7x7 window below 2 (of 255)
+FLAT_WINDOW, FLAT_STD = 7, 2.0
+
+
+def textureless(image: np.ndarray, window: int = FLAT_WINDOW, std: float = FLAT_STD) -> np.ndarray:
+    """Pixels without texture (walls, floors, ceilings): local grey-level std below ``std``."""
+    g = cv2.cvtColor(np.asarray(image, np.uint8), cv2.COLOR_RGB2GRAY).astype(np.float64)
+    mu = cv2.blur(g, (window, window))
+    return np.sqrt(np.maximum(cv2.blur(g * g, (window, window)) - mu * mu, 0.0)) < std
+
+
 def view_scores(pred: np.ndarray, gt: np.ndarray, input_valid: np.ndarray, K: np.ndarray,
                 normal: np.ndarray | None = None, conf: np.ndarray | None = None,
-                gt_normal: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
+                gt_normal: tuple[np.ndarray, np.ndarray] | None = None, flat: np.ndarray | None = None) -> dict:
     """Every number of one method on one view (NaN where it does not apply).
 
     Depth metrics on :func:`gt_mask` pixels; ``own``/``filled``: Abs Rel where the input had depth / had not;
+    ``filled_flat``: on the filled pixels that are texture-less (``flat``, :func:`textureless`);
     normals against plane fits of the ground truth (``normal`` None: plane fits of ``pred``); confidence:
     sparsification curve, AUSE and half ratio of Abs Rel on the pixels the method predicts."""
     pred = np.where(valid(pred), pred, 0.0).astype(np.float32)
@@ -148,6 +160,9 @@ def view_scores(pred: np.ndarray, gt: np.ndarray, input_valid: np.ndarray, K: np
     out = {k: dm[k] for k in ("abs_rel", "delta1", "rmse", "completeness")}
     out["own_abs_rel"] = depth_metrics(np.where(input_valid, pred, 0), g)["abs_rel"]
     out["filled_abs_rel"] = depth_metrics(np.where(input_valid, 0, pred), g)["abs_rel"]
+    out["filled_flat_abs_rel"] = math.nan
+    if flat is not None and (m & flat & ~input_valid).sum() >= 10:
+        out["filled_flat_abs_rel"] = depth_metrics(np.where(flat & ~input_valid, pred, 0), g)["abs_rel"]
     gn, gn_ok = gt_normal if gt_normal is not None else gt_normals_from_depth(g, K)
     if normal is None:
         normal, ok = gt_normals_from_depth(pred, K)
@@ -797,6 +812,7 @@ def score_view(seq: Recording, name: str, inp: CaseInput, refined, previews: Pat
     m = gt_mask(gt)
     gn = gt_normals_from_depth(np.where(m, gt, 0), K)
     own = valid(inp.depth)
+    flat = textureless(image)
     conf_in = inp.confidence if inp.confidence is not None else own.astype(np.float32)
     rows, depths = {}, {}
     kept: dict[str, np.ndarray] = {}
@@ -805,7 +821,7 @@ def score_view(seq: Recording, name: str, inp: CaseInput, refined, previews: Pat
         t0 = time.time()
         d, n, c = fn()
         seconds = time.time() - t0  # the method alone, not its scoring
-        s = view_scores(d, gt, own, K, normal=n, conf=c, gt_normal=gn)
+        s = view_scores(d, gt, own, K, normal=n, conf=c, gt_normal=gn, flat=flat)
         s["seconds"] = seconds
         rows[label], depths[label] = s, d
 
@@ -846,6 +862,7 @@ def write_preview(path: Path, image, gt, depths: dict) -> None:
 
 COLUMNS = [("abs_rel", "Abs Rel", 3), ("delta1", "δ<1.25", 3), ("rmse", "RMSE m", 3), ("completeness", "compl.", 3),
            ("own_abs_rel", "own px Abs Rel", 3), ("filled_abs_rel", "filled Abs Rel", 3),
+           ("filled_flat_abs_rel", "filled texture-less Abs Rel", 3),
            ("normal_median", "normal med °", 1), ("ause", "AUSE", 3), ("half_ratio", "conf half ratio", 2),
            ("seconds", "s/view", 2)]
 
@@ -948,7 +965,8 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 NOTES = """Notes: scored on pixels where the sensor has depth in 0.1-10 m (the same for every method); holes and NaN
-count as incomplete. own px / filled: Abs Rel where the input had depth / where it had none. Normals:
+count as incomplete. own px / filled: Abs Rel where the input had depth / where it had none; filled
+texture-less: the filled pixels whose 7x7 grey-level std is below 2 (of 255; walls, floors). Normals:
 median angle to plane fits of the sensor depth; idnrefine's own normals, the input's map where it has one,
 plane fits of the depth for the peers. AUSE and "conf half ratio" (mean Abs Rel of the most confident half /
 the other half; <= 0.5 means the confident half has at most half the error) rank the input by its own
@@ -1259,6 +1277,7 @@ def score_network_view(seq: Recording, name: str, scene, refined, previews: Path
     m = gt_mask(gt)
     gn = gt_normals_from_depth(np.where(m, gt, 0), seq.K)
     own = valid(upsample(v.depth, size))
+    flat = textureless(image)
     t0 = time.time()
     votes = geometric_votes(v, sources)
     t_votes = time.time() - t0
@@ -1269,7 +1288,8 @@ def score_network_view(seq: Recording, name: str, scene, refined, previews: Path
         d, n, c = fn()
         seconds = time.time() - t0 + extra
         d = upsample(d, size)
-        s = view_scores(d, gt, own, seq.K, normal=upsample(n, size), conf=upsample(c, size), gt_normal=gn)
+        s = view_scores(d, gt, own, seq.K, normal=upsample(n, size), conf=upsample(c, size), gt_normal=gn,
+                        flat=flat)
         s["seconds"] = seconds
         rows[label], depths[label] = s, d
 

@@ -90,6 +90,18 @@ def test_view_scores_counts_holes_and_splits_pixels():
     assert s["abs_rel"] == pytest.approx(0.1 * 8 / 24)
     assert s["half_ratio"] < 0.5 and s["ause"] == pytest.approx(0.0, abs=1e-9)
     assert s["normal_median"] < 1.0  # a fronto-parallel plane, fitted on both sides
+    assert np.isnan(s["filled_flat_abs_rel"])  # no texture mask given
+    flat = np.zeros(gt.shape, bool)
+    flat[:, 20:] = True  # texture-less: columns 20-23 filled (10 % off), 24+ holes
+    s = rd.view_scores(pred, gt, inp > 0, K, flat=flat)
+    assert s["filled_flat_abs_rel"] == pytest.approx(0.1)
+
+
+def test_textureless_finds_the_flat_part_of_an_image():
+    image = np.full((30, 40, 3), 120, np.uint8)
+    image[:, 20:] = np.random.default_rng(0).integers(0, 255, (30, 20, 3), dtype=np.uint8)
+    flat = rd.textureless(image)
+    assert flat[:, :15].all() and not flat[:, 25:].any()
 
 
 def test_pick_references_away_from_the_ends():
