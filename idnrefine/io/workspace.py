@@ -140,6 +140,14 @@ def _map_type(map_type: str) -> str:
     return map_type
 
 
+def _view_maps(depth: np.ndarray, normal: np.ndarray, confidence: np.ndarray) -> tuple[np.ndarray, ...]:
+    """One view's depth, normal and confidence cleaned (``io.maps.clean``), their shapes checked."""
+    d, n, c = clean(depth, "depth"), clean(normal, "normal"), clean(confidence, "confidence")
+    if d.ndim != 2 or n.shape != d.shape + (3,) or c.shape != d.shape:
+        raise ValueError(f"maps must be (H,W), (H,W,3), (H,W); got {d.shape}, {n.shape}, {c.shape}")
+    return d, n, c
+
+
 class WorkspaceLayout:
     """The paths of an output workspace (module docstring) and what it reads back of its own.
 
@@ -413,9 +421,7 @@ class OutputWorkspace(WorkspaceLayout):
         Returns:
             ``{"depth", "normal", "confidence": Path}``.
         """
-        d, n, c = clean(depth, "depth"), clean(normal, "normal"), clean(confidence, "confidence")
-        if d.ndim != 2 or n.shape != d.shape + (3,) or c.shape != d.shape:
-            raise ValueError(f"maps must be (H,W), (H,W,3), (H,W); got {d.shape}, {n.shape}, {c.shape}")
+        d, n, c = _view_maps(depth, normal, confidence)
         paths = {
             "depth": self.depth_path(name, "photometric"),
             "normal": self.normal_path(name, "photometric"),
@@ -462,11 +468,7 @@ class OutputWorkspace(WorkspaceLayout):
         bad = [f for f in formats if f not in MAP_FORMATS]
         if bad:
             raise ValueError(f"unknown map formats {bad}; use {MAP_FORMATS}")
-        d = clean(depth, "depth")
-        n = clean(normal, "normal")
-        c = clean(confidence, "confidence")
-        if d.ndim != 2 or n.shape != d.shape + (3,) or c.shape != d.shape:
-            raise ValueError(f"maps must be (H,W), (H,W,3), (H,W); got {d.shape}, {n.shape}, {c.shape}")
+        d, n, c = _view_maps(depth, normal, confidence)
         if image is None:
             ipath = self.image_path(name)
             im = cv2.imread(str(ipath), cv2.IMREAD_COLOR | cv2.IMREAD_IGNORE_ORIENTATION) if ipath.is_file() else None
