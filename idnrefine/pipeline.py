@@ -588,9 +588,10 @@ def run_views(
         )
         if o.input_layout:
             summary["input_layout"] = write_input_layout(scene, ow.root, targets)
-        if (scene.points is None or len(scene.points) == 0) and summary.get("refined"):
-            # a posed folder has no SfM points, and COLMAP's stereo_fusion picks each image's
-            # neighbours by the points they share: make them from the refined maps
+        if summary["sparse_points"] == 0 and (summary["refined"] or summary["already_done"]):
+            # neither SfM points nor input depth (a posed folder for mvs), and COLMAP's stereo_fusion
+            # picks each image's neighbours by the points they share: make them from the refined maps
+            # (on every run: writing sparse/ at the start replaced the last run's)
             summary["sparse_points"] = ow.add_points_from_maps()
     summary["unusable"] = unusable
     summary["seconds"] = round(time.perf_counter() - t0, 3)
@@ -703,7 +704,9 @@ def _run_locked(
             ]
         )
     ow.depth_scale = depth_scale
-    ow.init_from_scene(scene if not is_mvs else dataclasses.replace(scene, views=[scene.view(n) for n in targets]))
+    points = ow.init_from_scene(
+        scene if not is_mvs else dataclasses.replace(scene, views=[scene.view(n) for n in targets])
+    )
 
     previous = None if o.overwrite else ow.read_summary()
     per_view: dict[str, dict] = dict((previous or {}).get("per_view") or {})
@@ -783,6 +786,7 @@ def _run_locked(
         "rejected": _mean(rows, "rejected"),
         "seconds_per_view": _mean([per_view[n] for n in refined], "seconds"),
         "seconds_predict_per_view": float(np.mean(seconds_predict)) if seconds_predict else None,
+        "sparse_points": points,
         "per_view": per_view,
     }
 

@@ -72,10 +72,14 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     assert pycolmap.stereo_fusion(str(tmp_path / "fused"), str(out), input_type="photometric").num_points3D() > 500
     _run(["fuse", str(out), "-o", str(tmp_path / "raw.mesh.ply"), "--maps", "raw", "--device", "cpu"])
     assert json.loads((tmp_path / "raw.mesh.json").read_text())["maps"] == "raw"
+    s2 = json.loads((out / "summary.json").read_text())
     # resume: nothing is redone
     r = _run(["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "2", "--device", "cpu",
               "--iterations", "3"])
     assert "(0 refined, 4 already done)" in r.output
+    # ... and its sparse/ (rewritten at the start of every run) has the points from the maps again
+    assert json.loads((out / "summary.json").read_text())["sparse_points"] == s2["sparse_points"] > 100
+    assert pycolmap.Reconstruction(str(out / "sparse")).num_points3D() == s2["sparse_points"]
     # other options into the same output: refused, naming what differs
     r = CliRunner().invoke(main, ["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "3"])
     assert r.exit_code == 2 and "matching_views" in r.stderr and "--overwrite" in r.stderr

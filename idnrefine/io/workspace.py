@@ -275,12 +275,16 @@ class OutputWorkspace(WorkspaceLayout):
         return path
 
     # --------------------------------------------------------------------------- scene
-    def init_from_scene(self, scene: Scene) -> None:
+    def init_from_scene(self, scene: Scene) -> int:
         """Write ``images/`` (once per image), ``sparse/`` (PINHOLE) and the stereo config files.
 
         Images are copied byte for byte from ``View.image_path`` when that file has the same
         format and decodes to exactly ``View.image``, else encoded from ``View.image`` (PNG
         lossless, JPEG quality 95).
+
+        Returns:
+            the number of points in ``sparse/`` (0: neither SfM points nor input depth to make
+            them from; :meth:`add_points_from_maps` once maps are written).
         """
         if not scene.views:
             raise IdnError("the scene has no views to write", self.root)
@@ -289,12 +293,13 @@ class OutputWorkspace(WorkspaceLayout):
             if dst.is_file() and not self.overwrite:
                 continue
             self._write_image(dst, v)
-        self._write_sparse(scene)
+        points = self._write_sparse(scene)
         names = [v.name for v in scene.views]
         write_text_atomic(self.root / "stereo" / "patch-match.cfg", "".join(f"{n}\n__auto__, 20\n" for n in names))
         write_text_atomic(self.root / "stereo" / "fusion.cfg", "".join(f"{n}\n" for n in names))
         for sub in ("depth_maps", "normal_maps", "confidence_maps"):
             (self.root / "stereo" / sub).mkdir(parents=True, exist_ok=True)
+        return points
 
     @staticmethod
     def _write_image(dst: Path, v) -> None:
@@ -311,7 +316,8 @@ class OutputWorkspace(WorkspaceLayout):
             raise IdnError("image encoding failed", dst)
         write_bytes_atomic(dst, buf.tobytes())
 
-    def _write_sparse(self, scene: Scene) -> None:
+    def _write_sparse(self, scene: Scene) -> int:
+        """Write ``sparse/`` (atomically, read back before it replaces the old one); its point count."""
         import pycolmap
 
         points, point_ids = scene.points, [v.point_ids for v in scene.views]
@@ -387,6 +393,7 @@ class OutputWorkspace(WorkspaceLayout):
                 os.replace(f, sparse / f.name)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
+        return int(rec.num_points3D())
 
     def add_points_from_maps(self) -> int:
         """Rebuild ``sparse/`` with points made from the refined depth maps written so far.
@@ -397,8 +404,6 @@ class OutputWorkspace(WorkspaceLayout):
         Returns:
             The number of points written.
         """
-        import pycolmap
-
         done = read_output_workspace(self.root)
         everything = _model_views(self.root, None, require_points=False)[0]
         by_name = {v.name: v for v in done.views}
@@ -406,8 +411,7 @@ class OutputWorkspace(WorkspaceLayout):
         for v in views:
             if v.name not in by_name:
                 v.depth = None
-        self._write_sparse(Scene(views=views, root=self.root))
-        return pycolmap.Reconstruction(str(self.root / "sparse")).num_points3D()
+        return self._write_sparse(Scene(views=views, root=self.root))
 
     # --------------------------------------------------------------------------- views
     def write_raw(self, name: str, depth: np.ndarray, normal: np.ndarray, confidence: np.ndarray) -> dict:
