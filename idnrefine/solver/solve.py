@@ -247,6 +247,23 @@ def _solve_level(
     return depth, normal, conf_d, conf_n
 
 
+def level_options(opt: SolverOptions, backend: str) -> dict[str, Any]:
+    """The keywords of :func:`_solve_level` that come from ``opt`` (all but ``iterations``, the
+    level's own affinity and ``own``), for ``solve`` and ``tiling.solve_tiled`` alike."""
+    return dict(
+        offsets=tuple(opt.offsets),
+        alpha=opt.alpha,
+        sigma_spatial=opt.sigma_spatial,
+        sigma_color=opt.sigma_color,
+        anchor=opt.anchor,
+        decay=opt.decay,
+        backend=backend,
+        propagation=opt.propagation,
+        full_slope=opt.full_slope_confidence,
+        mean=opt.mean,
+    )
+
+
 def _initial_normals(
     depth: Tensor,
     conf_d: Tensor,
@@ -304,18 +321,7 @@ def solve_torch(
         conf_depth.to(dtype),
         None if conf_normal is None else conf_normal.to(dtype),
     )
-    kw: dict[str, Any] = dict(
-        offsets=offsets,
-        alpha=opt.alpha,
-        sigma_spatial=sigma_spatial,
-        sigma_color=sigma_color,
-        anchor=opt.anchor,
-        decay=opt.decay,
-        backend=backend,
-        propagation=opt.propagation,
-        full_slope=opt.full_slope_confidence,
-        mean=opt.mean,
-    )
+    kw = level_options(opt, backend)
 
     # level 0 is the input resolution. Estimated normals are fitted on every level, where pooled
     # sparse points are dense enough to fit planes; they (and the level's affinity) depend on the

@@ -36,6 +36,7 @@ from idnrefine.solver.solve import (
     _initial_normals,
     _solve_level,
     batch_of_one,
+    level_options,
     numpy_result,
     resolve_backend,
     take_prior,
@@ -151,14 +152,7 @@ def solve_tiled(
     """
     opt = with_overrides(options, SolverOptions, overrides)
     iterations, offsets, levels, reach = opt.iterations, tuple(opt.offsets), opt.levels, opt.reach
-    alpha, sigma_spatial, sigma_color, anchor, decay = (
-        opt.alpha,
-        opt.sigma_spatial,
-        opt.sigma_color,
-        opt.anchor,
-        opt.decay,
-    )
-    prior_weight = opt.prior_weight
+    sigma_spatial, sigma_color, anchor, prior_weight = opt.sigma_spatial, opt.sigma_color, opt.anchor, opt.prior_weight
     if tile is not None and (tile < 2 or tile % 2):
         raise ValueError(f"tile must be an even size >= 2, got {tile}")
     numpy_in = not isinstance(depth, torch.Tensor)
@@ -187,18 +181,7 @@ def solve_tiled(
         None if conf_normal is None else conf_normal.to(dtype),
     )
     o = max(int(x) for x in offsets)
-    kw: dict[str, Any] = dict(
-        offsets=offsets,
-        alpha=alpha,
-        sigma_spatial=sigma_spatial,
-        sigma_color=sigma_color,
-        anchor=anchor,
-        decay=decay,
-        backend=backend,
-        propagation=opt.propagation,
-        full_slope=opt.full_slope_confidence,
-        mean=opt.mean,
-    )
+    kw = level_options(opt, backend)
 
     pyramid: list[tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor] | None] = []
     d, n, cd, cn, img, k = depth, normal, conf_d, conf_n, image, K
