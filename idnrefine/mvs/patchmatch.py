@@ -38,7 +38,6 @@ run is deterministic whatever the thread count. No torch path for CUDA yet.
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -49,7 +48,7 @@ import torch.nn.functional as F
 from idnrefine.errors import IdnError
 from idnrefine.mvs.planesweep import to_gray
 from idnrefine.mvs.prediction import Prediction, fitted_normals
-from idnrefine.solver.fast import HAVE_NUMBA, njit, prange
+from idnrefine.solver.fast import HAVE_NUMBA, jit_kernel, njit, prange
 
 Tensor = torch.Tensor
 
@@ -187,18 +186,6 @@ class PatchMatchResult:
     cost: np.ndarray
     views: np.ndarray
     confidence: np.ndarray
-
-
-def _jit(fn):
-    """``njit(parallel=True, fastmath=True, cache=True)`` (uncached where no cache dir is writable)."""
-    if not HAVE_NUMBA:
-        return fn
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            return njit(parallel=True, fastmath=True, cache=True, error_model="numpy")(fn)
-    except Exception:  # pragma: no cover - read-only install
-        return njit(parallel=True, fastmath=True, cache=False, error_model="numpy")(fn)
 
 
 def _inline(fn):
@@ -575,10 +562,10 @@ if HAVE_NUMBA:
     _hash = _inline(_hash)
     _facing = _inline(_facing)
     _random_normal = _inline(_random_normal)
-    _weights_kernel = _jit(_weights_kernel)
-    _init_kernel = _jit(_init_kernel)
-    _score_kernel = _jit(_score_kernel)
-    _pass_kernel = _jit(_pass_kernel)
+    _weights_kernel = jit_kernel(_weights_kernel, fastmath=True)
+    _init_kernel = jit_kernel(_init_kernel, fastmath=True)
+    _score_kernel = jit_kernel(_score_kernel, fastmath=True)
+    _pass_kernel = jit_kernel(_pass_kernel, fastmath=True)
 
 
 # ------------------------------------------------------------------------------------------ driver

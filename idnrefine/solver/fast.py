@@ -81,8 +81,9 @@ except Exception:  # pragma: no cover - exercised only without numba
     prange = range  # type: ignore[misc]
 
 
-def _jit(fn):
-    """``njit(parallel=True, fastmath=False, cache=True)``; without caching where no cache dir is writable.
+def jit_kernel(fn, *, fastmath: bool = False):
+    """``njit(parallel=True, fastmath=fastmath, cache=True)``; without caching where no cache dir is
+    writable. The solver's kernels and ``mvs.patchmatch``'s (``fastmath=True``) both use it.
 
     numba caches next to the source, else in ``NUMBA_CACHE_DIR`` / the user cache; where neither
     is writable (read-only install, no home) it refuses ``cache=True``, and we compile per process.
@@ -92,9 +93,9 @@ def _jit(fn):
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            return njit(parallel=True, fastmath=False, cache=True, error_model="numpy")(fn)
+            return njit(parallel=True, fastmath=fastmath, cache=True, error_model="numpy")(fn)
     except Exception:
-        return njit(parallel=True, fastmath=False, cache=False, error_model="numpy")(fn)
+        return njit(parallel=True, fastmath=fastmath, cache=False, error_model="numpy")(fn)
 
 
 # ----------------------------------------------------------------------------- kernels (numba)
@@ -735,11 +736,11 @@ if HAVE_NUMBA:
     _slopes = njit(cache=True, inline="always", error_model="numpy")(_slopes)
     _span = njit(cache=True, inline="always", error_model="numpy")(_span)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
-    _affinity_nb = _jit(_affinity_kernel)
-    _d_nb = _jit(_d_kernel)
-    _n_nb = _jit(_n_kernel)
-    _upsample_nb = _jit(_upsample_kernel)
-    _downsample_nb = _jit(_downsample_kernel)
+    _affinity_nb = jit_kernel(_affinity_kernel)
+    _d_nb = jit_kernel(_d_kernel)
+    _n_nb = jit_kernel(_n_kernel)
+    _upsample_nb = jit_kernel(_upsample_kernel)
+    _downsample_nb = jit_kernel(_downsample_kernel)
 
 
 # ------------------------------------------------------------------------------- host side
