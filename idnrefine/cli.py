@@ -58,22 +58,28 @@ def _catch_sigterm(ctx: click.Context) -> None:
     """
     if threading.current_thread() is not threading.main_thread():
         return
+    # a SIGTERM while pycolmap loads would meet no handler or glog's (a C stack dump): it waits
+    # blocked until ours is set, and is delivered to it when the mask is restored below
+    mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGTERM})
     try:
-        # cv2 before pycolmap: the other order makes cv2's PNG encoder free() through the wrong
-        # zlib and abort (seen in a fresh venv of opencv-python-headless 5.1 + pycolmap 4.2.1)
-        import cv2  # noqa: F401
-        import pycolmap  # noqa: F401
-    except ImportError:  # pragma: no cover - a dependency; fine without it
-        pass
-    previous = signal.getsignal(signal.SIGTERM)
-    if previous not in (signal.SIG_DFL, None):  # None: set outside Python (glog)
-        return
-    signal.signal(signal.SIGTERM, _on_sigterm)
+        try:
+            # cv2 before pycolmap: the other order makes cv2's PNG encoder free() through the wrong
+            # zlib and abort (seen in a fresh venv of opencv-python-headless 5.1 + pycolmap 4.2.1)
+            import cv2  # noqa: F401
+            import pycolmap  # noqa: F401
+        except ImportError:  # pragma: no cover - a dependency; fine without it
+            pass
+        previous = signal.getsignal(signal.SIGTERM)
+        if previous not in (signal.SIG_DFL, None):  # None: set outside Python (glog)
+            return
+        signal.signal(signal.SIGTERM, _on_sigterm)
 
-    def restore() -> None:
-        signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+        def restore() -> None:
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
 
-    ctx.call_on_close(restore)
+        ctx.call_on_close(restore)
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
 
 def os_error_of(exc: BaseException) -> OSError | None:

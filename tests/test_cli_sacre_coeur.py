@@ -32,7 +32,10 @@ def test_sparse_model_is_densified_and_fused(sacre_coeur_sparse, tmp_path):
     assert "100.0%" in r.output
 
     mesh = tmp_path / "mesh.ply"
-    r = CliRunner().invoke(main, ["fuse", str(out), "-o", str(mesh), "--points", str(tmp_path / "cloud.ply")])
+    # a 3 cm voxel: the default (the pixel footprint, 1.2 cm) spends 35 s in open3d's integration on
+    # 2 cores (100 s inside the full suite) for the same check; the default is fused on the demo
+    r = CliRunner().invoke(main, ["fuse", str(out), "-o", str(mesh), "--points", str(tmp_path / "cloud.ply"),
+                                  "--voxel-size", "0.03"])
     assert r.exit_code == 0, r.output
     f = json.loads(mesh.with_suffix(".json").read_text())
     assert f["vertices"] > 1000 and f["triangles"] > 1000 and mesh.stat().st_size > 10000

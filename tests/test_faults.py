@@ -128,9 +128,38 @@ def _env() -> dict[str, str]:
     return {**os.environ, "PYTHONPATH": str(ROOT) + (os.pathsep + path if path else "")}
 
 
+#: every CLI subprocess a test started; killed with its process group when the test ends, so a
+#: test that fails (or a run that hangs) never leaves a process behind to slow the rest of the suite
+_CHILDREN: list[subprocess.Popen] = []
+
+
 def _start(args: list[str]) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "idnrefine.cli", *args], env=_env(), cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    """The CLI in a subprocess of its own process group, its stacks dumped on SIGABRT (faulthandler)."""
+    p = subprocess.Popen([sys.executable, "-m", "idnrefine.cli", *args], env={**_env(), "PYTHONFAULTHANDLER": "1"},
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    _CHILDREN.append(p)
+    return p
+
+
+@pytest.fixture(autouse=True)
+def _no_child_outlives_its_test() -> Iterator[None]:
+    yield
+    while _CHILDREN:
+        p = _CHILDREN.pop()
+        with contextlib.suppress(ProcessLookupError, PermissionError):
+            os.killpg(p.pid, signal.SIGKILL)  # the run and whatever it started (workers, fork server)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            p.communicate(timeout=30)
+
+
+def _communicate(p: subprocess.Popen, timeout: float) -> tuple[str, str]:
+    """``p.communicate(timeout)``; a run still going then fails the test with its Python stacks."""
+    try:
+        return p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGABRT)  # faulthandler prints every thread's stack, then it dies
+        _, err = p.communicate(timeout=60)
+        pytest.fail(f"the run did not end within {timeout} s; its stacks:\n{err[-6000:]}")
 
 
 def _wait_for(check, timeout: float, what: str, proc: subprocess.Popen | None = None) -> None:
@@ -198,7 +227,7 @@ def test_disk_full_in_a_worker(workspace, tmp_path):
         out = full / "out"
         before = tree_hash(workspace)
         p = _start(["colmap", str(workspace), "-o", str(out), *SMALL, "--workers", "2"])
-        _, err = p.communicate(timeout=300)
+        _, err = _communicate(p, 300)
         assert p.returncode == 2, err
         _one_line(err, f"error: {out}/", "No space left on device")
         assert tree_hash(workspace) == before and _temporaries(out) == []
@@ -259,7 +288,7 @@ def test_sigterm_exits_like_sigint(workspace, tmp_path):
     p = _start(["colmap", str(workspace), "-o", str(out), *args])
     _wait_for(lambda: (out / "previews").is_dir() and any((out / "previews").iterdir()), 300, "preview", p)
     p.send_signal(signal.SIGTERM)
-    _, err = p.communicate(timeout=120)
+    _, err = _communicate(p, 120)
     assert p.returncode == 143, (p.returncode, err)
     _one_line(err, "interrupted: ", f"finished outputs are kept in {out}; rerun to resume")
     assert "Aborted" not in err and "SIGTERM" not in err
@@ -282,6 +311,27 @@ def test_sigterm_exits_like_sigint(workspace, tmp_path):
     s = json.loads((out / "summary.json").read_text())
     assert len(s["already_done"]) == len(names) - len(s["refined"]) and not s["redone_changed"]
     assert _maps(out) == _maps(ref) and len(_maps(ref)) == 3 * len(names)
+
+
+def test_sigterm_while_pycolmap_loads_waits_for_our_handler(tmp_path):
+    """A SIGTERM sent while the CLI imports pycolmap (before its handler can be set, glog's would
+    print a C stack) is held blocked and then handled as ours: exit 143, one ``interrupted:`` line."""
+    script = (
+        "import builtins, os, signal, sys\n"
+        "import idnrefine.cli as cli\n"
+        "real = builtins.__import__\n"
+        "def hook(name, *a, **k):\n"
+        "    if name == 'pycolmap':\n"
+        "        os.kill(os.getpid(), signal.SIGTERM)\n"
+        "    return real(name, *a, **k)\n"
+        "builtins.__import__ = hook\n"
+        f"sys.argv = ['idnrefine', 'colmap', {str(tmp_path / 'nope')!r}, '-o', {str(tmp_path / 'out')!r}]\n"
+        "cli.main()\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script], env=_env(), cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 143, (r.returncode, r.stderr)
+    _one_line(r.stderr, "interrupted: ", "rerun to resume")
 
 
 def test_sigterm_handler_is_restored(workspace, tmp_path, one_torch_thread):

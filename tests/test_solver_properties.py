@@ -122,23 +122,72 @@ def test_confidence_is_higher_at_measurements_than_far_from_them():
     assert res.confidence[keep].mean() > res.confidence[~keep].mean()
 
 
-@pytest.mark.slow
-def test_gradcheck_float64():
-    torch.manual_seed(0)
-    h, w = 9, 11
+def _grad_inputs(h: int, w: int, seed: int):
+    """Float64 maps near a slanted plane: depth, normal, image, K, two confidences."""
+    torch.manual_seed(seed)
     K = torch.tensor(intrinsics(h, w, 10.0))[None]
     depth0, n0 = plane_maps(intrinsics(h, w, 10.0), h, w, (0.2, 0.1, -1.0), 2.0)
     depth = (torch.tensor(depth0) * (1 + 0.05 * torch.rand(h, w, dtype=torch.float64)))[None, None]
     normal = torch.tensor(n0).permute(2, 0, 1)[None] + 0.05 * torch.randn(1, 3, h, w, dtype=torch.float64)
     normal = normal / normal.norm(dim=1, keepdim=True)
-    image = 255 * torch.rand(1, 3, h, w, dtype=torch.float64)
+    image = 120 + 8 * torch.rand(1, 3, h, w, dtype=torch.float64)  # contrast the affinity leaves > 0.1
     cd = 0.2 + 0.8 * torch.rand(1, 1, h, w, dtype=torch.float64)
     cn = 0.2 + 0.8 * torch.rand(1, 1, h, w, dtype=torch.float64)
+    return depth, normal, image, K, cd, cn
+
+
+@pytest.mark.parametrize(
+    "variant",
+    [dict(), dict(anchor="initial", propagation="blend", mean="inverse")],  # the paper's; the runner's
+    ids=["paper", "runner"],
+)
+def test_gradcheck_whole_solve(variant):
+    """The whole pyramid solve, by gradcheck's fast mode (a random projection ``v^T J u`` of the
+    Jacobian against finite differences; the full Jacobian of 500 outputs took 100 s). The steps
+    are checked entry by entry below."""
+    depth, normal, image, K, cd, cn = _grad_inputs(9, 11, seed=0)
     args = [t.clone().requires_grad_(True) for t in (depth, normal, cd, cn)]
 
     def f(d, n, c1, c2):
-        r = solve(d, n, image, K, c1, c2, iterations=2, offsets=(1, 3), levels=2)
+        r = solve(d, n, image, K, c1, c2, iterations=2, offsets=(1, 3), levels=2, **variant)
         return r.depth, r.normal, r.confidence
+
+    for _ in range(2):  # two random projections
+        assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True)
+
+
+@pytest.mark.parametrize("propagation", ["plane", "blend"])
+@pytest.mark.parametrize("mean", ["depth", "inverse"])
+def test_gradcheck_d_step(propagation, mean):
+    """The D-step's full Jacobian against finite differences (depth, normals, confidences, anchor)."""
+    from idnrefine.geometry import rays as pixel_rays
+    from idnrefine.solver.steps import d_step
+
+    depth, normal, image, K, cd, cn = _grad_inputs(5, 6, seed=1)
+    offsets = (1, 2)
+    aff = bilateral_affinity(image, offsets, 3.0, 50.0)
+    rays = pixel_rays(K, 5, 6)
+    args = [t.clone().requires_grad_(True) for t in (depth, normal, cd, cn)]
+
+    def f(d, n, c1, c2):
+        return d_step(d, n, c1, c2, depth, c1, rays, K, aff, offsets, 0.5, propagation=propagation, mean=mean)
+
+    assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-5, rtol=1e-3)
+
+
+def test_gradcheck_n_step():
+    """The N-step's closed-form plane fit, full Jacobian (depth, normals, confidences)."""
+    from idnrefine.geometry import rays as pixel_rays
+    from idnrefine.solver.steps import n_step
+
+    depth, normal, image, K, cd, cn = _grad_inputs(5, 6, seed=2)
+    offsets = (1, 2)
+    aff = bilateral_affinity(image, offsets, 3.0, 50.0)
+    rays = pixel_rays(K, 5, 6)
+    args = [t.clone().requires_grad_(True) for t in (depth, normal, cd, cn)]
+
+    def f(d, n, c1, c2):
+        return n_step(d, n, c1, n, c2, rays, K, aff, offsets, 0.5)
 
     assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-5, rtol=1e-3)
 
