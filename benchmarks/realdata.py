@@ -1074,7 +1074,9 @@ def run_case(
         ws, views = folder / "workspace", seq.names
         if rebuild or not (ws / "sparse" / "points3D.bin").is_file():
             build_tum(seq, ws)
-        run = cached_run(out, ["colmap", str(ws), "-o", str(out), "--device", "cpu"], views, rebuild)
+        # the Kinect's depth, as its user runs it: a sensor's depth does not depend on the texture
+        run = cached_run(out, ["colmap", str(ws), "-o", str(out), "--device", "cpu", "--depth-from", "sensor"], views,
+                         rebuild)
         scene = {v.name: v for v in _read_colmap(ws, views)}
         inputs = {n: CaseInput(scene[n].depth, None, scene[n].normal) for n in views}
     else:  # (c): idnrefine mvs on the sparse workspace; its cached initial prediction is the peers' input

@@ -21,6 +21,7 @@ from idnrefine import __version__
 from idnrefine.errors import IdnError
 from idnrefine.options import (
     COLMAP_INPUTS,
+    DEPTH_SOURCES,
     DEVICES,
     FUSION_MAPS,
     LAYOUTS,
@@ -339,6 +340,14 @@ run_options = _compose(
         help="Solver memory per worker, e.g. 4G; larger views are solved in tiles. "
         "auto: the available memory shared by the workers.",
     ),
+    click.option(
+        "--depth-from",
+        type=click.Choice(list(DEPTH_SOURCES)),
+        default=_RUN.depth_from,
+        show_default=True,
+        help="matcher: stereo/MVS/network depth, trusted less on texture-less patches; "
+        "sensor: RGB-D/LiDAR depth, whatever the texture.",
+    ),
 )
 
 
@@ -354,6 +363,7 @@ def _run_options(
     workers: int,
     scheduler: str | None,
     max_memory: str | None,
+    depth_from: str = _RUN.depth_from,
 ) -> RunOptions:
     if workers < 1:  # before --max-memory auto divides by it
         raise IdnError(f"--workers must be at least 1, got {workers}")
@@ -368,6 +378,7 @@ def _run_options(
         workers=workers,
         scheduler=scheduler,
         max_memory=_memory(max_memory, workers),
+        depth_from=depth_from,
         solver=dataclasses.replace(_RUN.solver, iterations=iterations),
     ).check()
 

@@ -35,6 +35,8 @@ MAP_FORMATS = ("png", "exr", "npy", "pfm")
 SOLVER_BACKENDS = ("auto", "torch", "numba", "triton")
 CONSISTENCY_RULES = ("kth", "mean", "any")
 COLMAP_INPUTS = ("auto", "dense", "sparse")
+#: where the input depth comes from: a matcher (stereo, MVS, a network) or an active sensor
+DEPTH_SOURCES = ("matcher", "sensor")
 LAYOUTS = ("auto", "colmap", "idn", "deepvideomvs", "scannet", "tum")
 #: what ``idnrefine refine`` reads: COLMAP workspaces, MVSNet-family outputs, OpenMVS depth maps
 REFINE_LAYOUTS = ("auto", "colmap", "mvsnet", "openmvs")
@@ -199,6 +201,11 @@ class ConsistencyOptions:
             spread of the refined log depth over a window (``confidence.spread``); 0: the solver's
             alone. The depth is not changed.
         spread_window: that window's side as a fraction of the long image side.
+        texture_sigma: the input's confidence is multiplied by the image's local texture,
+            ``v / (v + texture_sigma^2)`` with ``v`` the grey variance over the window below
+            (``confidence.texture``): depth matched on a texture-less patch is a guess. Dense
+            maps only (sparse SfM points keep theirs). 0: off.
+        texture_window: that window's side in pixels (odd).
     """
 
     tau: float = 0.02
@@ -211,6 +218,8 @@ class ConsistencyOptions:
     adaptive_tau: bool = False
     spread_tau: float = 0.05
     spread_window: float = 0.04
+    texture_sigma: float = 4.0
+    texture_window: int = 7
 
     def check(self) -> ConsistencyOptions:
         _at_least("tau", self.tau, 1e-9, integer=False)
@@ -221,6 +230,10 @@ class ConsistencyOptions:
         _within("min_angle_deg", self.min_angle_deg, 0.0, 90.0)
         _at_least("spread_tau", self.spread_tau, 0.0, integer=False)
         _within("spread_window", self.spread_window, 1e-3, 1.0)
+        _at_least("texture_sigma", self.texture_sigma, 0.0, integer=False)
+        _at_least("texture_window", self.texture_window, 1)
+        if self.texture_window % 2 == 0:
+            raise _bad("texture_window", f"must be odd, got {self.texture_window!r}")
         return self
 
 
@@ -287,6 +300,9 @@ class RunOptions:
         max_memory: solver bytes per worker on CPU; larger views are solved in tiles (None: whole).
         input_layout: ``refine`` only: also write the refined maps in the input's own layout
             (``OUT/mvsnet/`` for MVSNet-family input, ``OUT/openmvs/*.dmap`` for OpenMVS input).
+        depth_from: ``matcher`` (stereo, MVS, a network: depth on texture-less patches is a guess
+            and is trusted less, ``ConsistencyOptions.texture_sigma``) or ``sensor`` (RGB-D, LiDAR,
+            time of flight: the image's texture says nothing of the depth; the texture factor is off).
         solver: the solver's options (:data:`RUN_SOLVER`).
         consistency: the hybrid confidence's options; None: the input's preset
             (:data:`COLMAP_CONSISTENCY`, or :data:`MVS_CONSISTENCY` for predictions).
@@ -303,6 +319,7 @@ class RunOptions:
     scheduler: str | None = None
     max_memory: int | None = None
     input_layout: bool = False
+    depth_from: str = "matcher"
     solver: SolverOptions = field(default_factory=lambda: RUN_SOLVER)
     consistency: ConsistencyOptions | None = None
 
@@ -315,6 +332,7 @@ class RunOptions:
         if bad:
             raise _bad("formats", f"has unknown format(s) {', '.join(bad)} (choose from {', '.join(MAP_FORMATS)})")
         _at_least("workers", self.workers, 1)
+        _one_of("depth_from", self.depth_from, DEPTH_SOURCES)
         if self.scheduler is not None and not str(self.scheduler).strip():
             raise _bad("scheduler", "must be an address such as tcp://HOST:PORT")
         if self.max_memory is not None and self.max_memory < 64 * 2**20:

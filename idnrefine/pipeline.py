@@ -547,6 +547,8 @@ def run_views(
     consistency = o.consistency or (
         MVS_CONSISTENCY if is_mvs else NETWORK_CONSISTENCY if network else COLMAP_CONSISTENCY
     )
+    if o.depth_from == "sensor":  # an active sensor's depth does not depend on the image's texture
+        consistency = dataclasses.replace(consistency, texture_sigma=0.0)
 
     # a view without any usable depth cannot be refined: named, skipped; a run refining nothing fails
     unusable: dict[str, str] = {}

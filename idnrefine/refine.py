@@ -18,6 +18,7 @@ import torch
 from idnrefine import geometry
 from idnrefine.confidence.hybrid import view_confidence
 from idnrefine.confidence.spread import spread_confidence
+from idnrefine.confidence.texture import texture_confidence
 from idnrefine.errors import IdnError
 from idnrefine.options import COLMAP_CONSISTENCY, RUN_SOLVER, ConsistencyOptions, SolverOptions
 from idnrefine.records import RefineResult, View
@@ -67,6 +68,13 @@ def _confidence(
         # a low confidence still lets consistent outliers spread: drop them (MVS_CONSISTENCY's note)
         c_d = torch.where(c_d >= opt.min_confidence, c_d, torch.zeros_like(c_d))
         d = torch.where(c_d > 0, d, torch.zeros_like(d))
+    if opt.texture_sigma > 0 and view.image is not None and view.meta.get("input") != "sparse":
+        # after the cut, which judges the input's own evidence: depth from a texture-less patch
+        # then weighs less in the solve than depth matched on texture (confidence.texture); SfM
+        # points are triangulated features, not a dense matcher's output, and keep theirs
+        tex = map_tensor(texture_confidence(view.image, opt.texture_window, opt.texture_sigma), dev).to(c_d)
+        c_d = c_d * tex
+        c_n = None if c_n is None else c_n * tex
     if not opt.judge_normals:
         c_n = None if view.normal is None else c_d.clone()
     return c_d, c_n, d, conf.tau

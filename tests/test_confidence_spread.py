@@ -60,8 +60,9 @@ def test_refine_view_multiplies_the_solver_confidence_and_keeps_the_depth():
     image[:, 32:] = 200
     K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
     v = View(name="v.png", image=image, K=K, cam_from_world=np.eye(4), depth=depth)
-    off = refine_view(v, [], consistency=ConsistencyOptions(spread_tau=0.0), geometric=False)
-    on = refine_view(v, [], consistency=ConsistencyOptions(), geometric=False)
+    # the two flat halves have no texture: the texture factor (tests/test_confidence_texture.py) is off here
+    off = refine_view(v, [], consistency=ConsistencyOptions(spread_tau=0.0, texture_sigma=0.0), geometric=False)
+    on = refine_view(v, [], consistency=ConsistencyOptions(texture_sigma=0.0), geometric=False)
     np.testing.assert_array_equal(on.depth, off.depth)
     np.testing.assert_allclose(on.confidence, off.confidence * spread_confidence(off.depth), rtol=1e-6)
     assert on.confidence[:, 31:33].max() < 0.05 < on.confidence[:, :20].min()  # the edge (3 px box), not the planes

@@ -18,7 +18,9 @@ MIN_CONFIDENCE = MVS_CONSISTENCY.min_confidence
 
 
 def _hybrid(target, initial, neighbours, **consistency) -> np.ndarray:
-    """The hybrid depth confidence the MVS refinement feeds the solver (2 solver iterations)."""
+    """The hybrid depth confidence the MVS refinement feeds the solver (2 solver iterations),
+    without the texture factor (tests/test_confidence_texture.py): these tests judge the geometric rule."""
+    consistency = {"texture_sigma": 0.0, **consistency}
     r = refine_view(prediction_view(target, initial), neighbours,
                     consistency=dataclasses.replace(MVS_CONSISTENCY, **consistency),
                     solver=dataclasses.replace(RUN_SOLVER, iterations=2))

@@ -60,7 +60,9 @@ def test_refine_mvsnet_layout_end_to_end(noisy, tmp_path):
     # pair.txt as colmap2mvsnet writes it: each view's best sources (here by shared SfM points)
     write_mvsnet(scene, src, pairs=select_source_views(scene, num=3, min_angle_deg=1.0))
     out = tmp_path / "out"
-    r = _ok(["refine", str(src), "-o", str(out), "--input-layout", *FAST])
+    # the demo's maps are its ground truth with noise that does not depend on the image (as a
+    # sensor's): the texture factor, for matchers' guesses, only costs it (docs/pipeline.md)
+    r = _ok(["refine", str(src), "-o", str(out), "--input-layout", *FAST, "--depth-from", "sensor"])
     s = json.loads((out / "summary.json").read_text())
     assert s["command"] == "refine" and s["input"]["layout"] == "mvsnet" and len(s["refined"]) == 5
     assert "input layout:" in r.output
