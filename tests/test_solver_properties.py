@@ -156,38 +156,43 @@ def test_gradcheck_whole_solve(variant):
         assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-5, rtol=1e-3, fast_mode=True)
 
 
+#: the steps' checkerboard offsets in the gradchecks below (a 5x6 map holds both)
+STEP_OFFSETS = (1, 2)
+
+
+def _step_inputs(seed: int):
+    """5x6 float64 maps for one step: depth, normal, K, two confidences, affinity, rays; and the
+    four differentiated inputs (depth, normal, conf_d, conf_n) as leaves."""
+    from idnrefine.geometry import rays
+
+    depth, normal, image, K, cd, cn = _grad_inputs(5, 6, seed=seed)
+    aff = bilateral_affinity(image, STEP_OFFSETS, 3.0, 50.0)
+    leaves = [t.clone().requires_grad_(True) for t in (depth, normal, cd, cn)]
+    return depth, K, aff, rays(K, 5, 6), leaves
+
+
 @pytest.mark.parametrize("propagation", ["plane", "blend"])
 @pytest.mark.parametrize("mean", ["depth", "inverse"])
 def test_gradcheck_d_step(propagation, mean):
     """The D-step's full Jacobian against finite differences (depth, normals, confidences, anchor)."""
-    from idnrefine.geometry import rays as pixel_rays
     from idnrefine.solver.steps import d_step
 
-    depth, normal, image, K, cd, cn = _grad_inputs(5, 6, seed=1)
-    offsets = (1, 2)
-    aff = bilateral_affinity(image, offsets, 3.0, 50.0)
-    rays = pixel_rays(K, 5, 6)
-    args = [t.clone().requires_grad_(True) for t in (depth, normal, cd, cn)]
+    depth, K, aff, rays, args = _step_inputs(seed=1)
 
     def f(d, n, c1, c2):
-        return d_step(d, n, c1, c2, depth, c1, rays, K, aff, offsets, 0.5, propagation=propagation, mean=mean)
+        return d_step(d, n, c1, c2, depth, c1, rays, K, aff, STEP_OFFSETS, 0.5, propagation=propagation, mean=mean)
 
     assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-5, rtol=1e-3)
 
 
 def test_gradcheck_n_step():
     """The N-step's closed-form plane fit, full Jacobian (depth, normals, confidences)."""
-    from idnrefine.geometry import rays as pixel_rays
     from idnrefine.solver.steps import n_step
 
-    depth, normal, image, K, cd, cn = _grad_inputs(5, 6, seed=2)
-    offsets = (1, 2)
-    aff = bilateral_affinity(image, offsets, 3.0, 50.0)
-    rays = pixel_rays(K, 5, 6)
-    args = [t.clone().requires_grad_(True) for t in (depth, normal, cd, cn)]
+    _, K, aff, rays, args = _step_inputs(seed=2)
 
     def f(d, n, c1, c2):
-        return n_step(d, n, c1, n, c2, rays, K, aff, offsets, 0.5)
+        return n_step(d, n, c1, n, c2, rays, K, aff, STEP_OFFSETS, 0.5)
 
     assert torch.autograd.gradcheck(f, args, eps=1e-6, atol=1e-5, rtol=1e-3)
 
