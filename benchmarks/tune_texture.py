@@ -24,39 +24,28 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks import realdata as R  # noqa: E402
+from benchmarks.tune_network import score as score_network  # noqa: E402
 from idnrefine.options import COLMAP_CONSISTENCY, NETWORK_CONSISTENCY, RunOptions  # noqa: E402
 
 #: (sigma, window) pairs; sigma 0 is the factor off
 GRID = ((0.0, 7), (2.0, 7), (4.0, 5), (4.0, 7), (4.0, 11), (8.0, 7))
 
 
-def _refs(run_json: Path) -> list[str]:
-    args = json.loads(run_json.read_text())["args"]
-    return [args[i + 1] for i, x in enumerate(args) if x == "--images"]
-
-
 def score_case(case: str, base: Path, seq: R.Recording, refs: list[str], sigma: float, window: int, out: Path) -> dict:
     from idnrefine.io.mvsnet import read_mvsnet
     from idnrefine.pipeline import run_colmap, run_refine
 
-    if case == "f":
+    if case == "f":  # scored as tune_network scores it (1/4 maps brought to the image's pixels)
         c = dataclasses.replace(NETWORK_CONSISTENCY, texture_sigma=sigma, texture_window=window)
         ws = base / "f" / "workspace"
         targets = tuple(f"{R.net_id(n):08d}" for n in refs)
         run_refine(ws, out, RunOptions(device="cpu", images=targets, consistency=c, overwrite=True))
         scene = read_mvsnet(ws, frames=[R.net_name(n) for n in refs])
-        refined = R.read_refined(out, [R.net_name(n) for n in refs])
-        rows = []
-        for n in refs:
-            r, size = refined[R.net_name(n)], seq.size()
-            own = R.valid(R.upsample(scene.view(R.net_name(n)).depth, size))
-            rows.append(R.view_scores(R.upsample(r.depth, size), seq.gt(n), own, seq.K,
-                                      normal=R.upsample(r.normal, size), conf=R.upsample(r.confidence, size)))
-        return R.mean_scores(rows)
+        return score_network(seq, refs, {n: scene.view(R.net_name(n)).depth for n in refs}, out)
     c = dataclasses.replace(COLMAP_CONSISTENCY, texture_sigma=sigma, texture_window=window)
     args = json.loads((base / case / "out.run.json").read_text())["args"]
-    ws = Path(args[1])  # the workspace the cached run refined
-    views = _refs(base / case / "out.run.json")
+    ws = Path(args[1])  # the workspace and the views the cached run refined
+    views = [args[i + 1] for i, x in enumerate(args) if x == "--images"]
     run_colmap(ws, out, RunOptions(device="cpu", images=tuple(views), consistency=c, overwrite=True))
     inputs = {v.name: v.depth for v in R._read_colmap(ws, views)}
     refined = R.read_refined(out, views)

@@ -363,7 +363,7 @@ def _run_options(
     workers: int,
     scheduler: str | None,
     max_memory: str | None,
-    depth_from: str = _RUN.depth_from,
+    depth_from: str,
 ) -> RunOptions:
     if workers < 1:  # before --max-memory auto divides by it
         raise IdnError(f"--workers must be at least 1, got {workers}")

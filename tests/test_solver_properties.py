@@ -161,8 +161,8 @@ STEP_OFFSETS = (1, 2)
 
 
 def _step_inputs(seed: int):
-    """5x6 float64 maps for one step: depth, normal, K, two confidences, affinity, rays; and the
-    four differentiated inputs (depth, normal, conf_d, conf_n) as leaves."""
+    """5x6 float64 maps for one step: ``(depth, K, affinity, rays, leaves)``, ``leaves`` the four
+    differentiated inputs (depth, normal, conf_d, conf_n) as fresh leaf tensors."""
     from idnrefine.geometry import rays
 
     depth, normal, image, K, cd, cn = _grad_inputs(5, 6, seed=seed)
