@@ -22,6 +22,7 @@ single-scale solver.
 
     python benchmarks/realdata.py [--split check|tuning] [--cases a,b,c,d,f] [--views 12] [--cache DIR]
                                   [--json PATH] [--skip-mvs] [--rebuild] [--sfm-window 0]
+                                  [--plan-from poses|points]
 
 Split: ``tuning`` = the first three quarters of the sequence, ``check`` = the last quarter (the rule of
 ``benchmarks/mvs.py``); the SfM model, the stereo partners and idnrefine's source views all come from the
@@ -900,6 +901,10 @@ def case_dir(cache: Path, split: str, nviews: int, window: int) -> Path:
     return cache / "hololens-000" / split / (f"v{nviews}" + (f"-w{window}" if window > 0 else ""))
 
 
+#: extra ``idnrefine mvs`` arguments of case (c) (and so of (f), which reuses its prediction)
+MVS_EXTRA: list[str] = []
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DATA))
@@ -913,9 +918,12 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--skip-mvs", action="store_true",
                     help="leave cases (c) and (f) out (idnrefine mvs: a few s per view)")
     ap.add_argument("--rebuild", action="store_true", help="rebuild this split's inputs and rerun the CLI")
+    ap.add_argument("--plan-from", choices=("poses", "points"), default=None,
+                    help="pass --plan-from to case (c)'s idnrefine mvs (default: the CLI's own, poses)")
     ap.add_argument("--sfm-window", type=int, default=0,
                     help="SfM on the frames within this many of a reference only (quick runs; 0: the whole split)")
     args = ap.parse_args(argv)
+    MVS_EXTRA[:] = ["--plan-from", args.plan_from] if args.plan_from else []
     cases = [c for c in args.cases.split(",") if c and not (c in ("c", "f") and args.skip_mvs)]
     unknown = set(cases) - set(CASES)
     if unknown:
@@ -976,7 +984,8 @@ validity as confidence. idnrefine s/view is the CLI's wall time (process start a
 Case (f): every method runs on the 1/4 maps as read_mvsnet reads them; each result is brought to the image's
 pixels by nearest upsampling (map pixel i is image pixel 4 i) and scored there. The probability filter is
 MVSNet_pytorch eval.py's filter_depth (confidence > 0.8, < 1 px and < 1 % against each pair.txt source, at
-least N of the 3 agreeing; the reference's own depth, not the average); the confidence is the plane sweep's,
+least N of its pair.txt sources agreeing: 3, more for a reference that is also another's source; the
+reference's own depth, not the average); the confidence is the plane sweep's,
 not a calibrated probability."""
 
 
@@ -1083,7 +1092,7 @@ def run_case(
         from idnrefine.io.workspace import WorkspaceLayout
 
         views = refs
-        run = cached_run(out, ["mvs", str(ws_b), "-o", str(out), "--device", "cpu", *target_flags(views)], views,
+        run = cached_run(out, ["mvs", str(ws_b), "-o", str(out), "--device", "cpu", *target_flags(views), *MVS_EXTRA], views,
                          rebuild)
         lay = WorkspaceLayout(out)
         preds = {n: lay.load_prediction(n) for n in views}
@@ -1300,8 +1309,9 @@ def score_network_view(seq: Recording, name: str, scene, refined, previews: Path
     add("nearest fill of the network depth", lambda: (nearest_fill(v.depth), None, None))
     for k in FILTER_VIEWS:
         filt = probability_filter(v, votes, k)
-        add(f"prob > {FILTER_PROB} + geometric ≥ {k}/{len(sources)} (as is)", lambda f=filt: (f, None, None), t_votes)
-        add(f"prob > {FILTER_PROB} + geometric ≥ {k}/{len(sources)}, nearest-filled",
+        # the label names k only: a reference that is also another's source has more than 3 pair.txt sources
+        add(f"prob > {FILTER_PROB} + geometric ≥ {k} sources (as is)", lambda f=filt: (f, None, None), t_votes)
+        add(f"prob > {FILTER_PROB} + geometric ≥ {k} sources, nearest-filled",
             lambda f=filt: (nearest_fill(f), None, None), t_votes)
     kept: dict[str, np.ndarray] = {}
     add("guided filter (conf-normalised)", lambda: _kept(kept, "gf", confidence_filter(v.image, v.depth, lo)))
@@ -1323,7 +1333,7 @@ def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuil
     from idnrefine.io.mvsnet import read_mvsnet
 
     c_out = base / "c" / "out"
-    cached_run(c_out, ["mvs", str(ws_b), "-o", str(c_out), "--device", "cpu", *target_flags(refs)], refs, rebuild)
+    cached_run(c_out, ["mvs", str(ws_b), "-o", str(c_out), "--device", "cpu", *target_flags(refs), *MVS_EXTRA], refs, rebuild)
     folder = base / "f"
     ws, out = folder / "workspace", folder / "out"
     if rebuild or not (ws / "build.json").is_file():

@@ -26,6 +26,7 @@ from idnrefine.options import (
     FUSION_MAPS,
     LAYOUTS,
     MAP_FORMATS,
+    PLAN_SOURCES,
     PREDICTORS,
     REFINE_LAYOUTS,
     FusionOptions,
@@ -632,8 +633,16 @@ def demo_cmd(out, seed, device):
     type=float,
     default=_MVS.depth_range,
     metavar="MIN MAX",
-    help="Depth range to sweep [default: per view from sparse points, else triangulated "
-    "from the poses, else 2-100x the baseline].",
+    help="Depth range to sweep [default: per view triangulated from the poses (with --plan-from "
+    "points: from the sparse points first), else 2-100x the baseline].",
+)
+@click.option(
+    "--plan-from",
+    type=click.Choice(list(PLAN_SOURCES)),
+    default=_MVS.plan_from,
+    show_default=True,
+    help="What each view's depth range and matching views come from: the poses (SIFT triangulation, "
+    "frustum overlap) or a COLMAP model's sparse points (COLMAP's rule; measured worse on video).",
 )
 @click.option(
     "--layout",
@@ -651,6 +660,7 @@ def mvs_cmd(
     weights: str | None,
     matching_views: int,
     depth_range: tuple[float, float] | None,
+    plan_from: str,
     layout: str,
     frames: tuple[str, ...],
     **run: Any,
@@ -666,6 +676,7 @@ def mvs_cmd(
         weights=weights,
         matching_views=matching_views,
         depth_range=(depth_range[0], depth_range[1]) if depth_range else None,
+        plan_from=plan_from,
         layout=layout,
         frames=tuple(frames) or None,
     ).check()

@@ -41,6 +41,8 @@ LAYOUTS = ("auto", "colmap", "idn", "deepvideomvs", "scannet", "tum")
 #: what ``idnrefine refine`` reads: COLMAP workspaces, MVSNet-family outputs, OpenMVS depth maps
 REFINE_LAYOUTS = ("auto", "colmap", "mvsnet", "openmvs")
 PREDICTORS = ("auto", "planesweep", "patchmatch", "network")
+#: what ``idnrefine mvs`` plans each view's depth range and matching views from (MvsOptions.plan_from)
+PLAN_SOURCES = ("poses", "points")
 FUSION_MAPS = ("refined", "raw")
 
 
@@ -265,17 +267,19 @@ COLMAP_CONSISTENCY = ConsistencyOptions()
 MVS_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, min_confidence=0.4, judge_normals=False)
 
 #: network (MVSNet-family) and OpenMVS depth: the input confidence is the network's probability
-#: (or OpenMVS's normalised confidence) times this geometric check. Chosen on hololens-000's tuning
-#: split, case (f) of ``benchmarks/realdata.py`` (the plane sweep's depth and confidence in the
-#: MVSNet layout at 1/4 resolution, 3 ``pair.txt`` sources; ``benchmarks/tune_network.py``), idnrefine
-#: Abs Rel / delta1 at 100 % completeness: COLMAP's preset (tau 0.02, k 2, no cut) 0.199 / 0.865 ->
-#: 0.145 / 0.859. It is the field's fusion filter in soft form: 1 % relative depth difference (as
-#: MVSNet's ``filter_depth``), one source agreeing is enough (its 3 of 10 sources ~ 1 of 3), and a
-#: hybrid confidence under 0.8 is dropped (its probability threshold), the solver filling from what
-#: passes. The optimum is sharp (tuning Abs Rel: cut 0.7 0.182, 0.9 0.155; tau 0.005 0.147, 0.02
-#: 0.185; k 2 0.153 with delta1 0.809; no cut 0.233), so it is fitted to this input and not a law;
-#: OpenMVS input shares it unmeasured. ``judge_normals`` stays on (MVSNet-family input has no normals).
-NETWORK_CONSISTENCY = ConsistencyOptions(tau=0.01, k=1, min_confidence=0.8)
+#: (or OpenMVS's normalised confidence) times this geometric check: judged as our own MVS prediction
+#: is (:data:`MVS_CONSISTENCY`'s tau, k and cut; network input has no normals, so judge_normals is
+#: moot). Chosen on hololens-000's tuning split, case (f) of ``benchmarks/realdata.py`` (the plane
+#: sweep's depth and confidence in the MVSNet layout at 1/4 resolution, 3 ``pair.txt`` sources;
+#: ``benchmarks/tune_network.py``), idnrefine Abs Rel / delta1 at 100 % completeness, after the mvs
+#: stage planned from the poses (``MvsOptions.plan_from``, which changed this input):
+#: tau 0.01 / cut 0.8 (the previous preset, chosen on the previous input, where it was a sharp
+#: optimum) 0.091 / 0.894; tau 0.02 / 0.8 0.081; 0.05 / 0.8 0.073; 0.05 / 0.6 0.063; **0.05 / 0.4
+#: 0.062 / 0.946**; 0.05 / 0.5 0.062; 0.1 / 0.5 0.061 / 0.949; 0.1 / 0.6 0.063; k 2 (0.05 / 0.8)
+#: 0.083. The optimum is now broad (tau 0.05-0.1, cut 0.4-0.6 within 0.002), so the MVS values are
+#: taken rather than the best cell. The field's filter at its standard ratio (probability > 0.8, 1 %,
+#: >= 1 of 3 sources), nearest-filled: 0.074 / 0.930 on the same input.
+NETWORK_CONSISTENCY = ConsistencyOptions(tau=0.05, k=1, min_confidence=0.4)
 
 
 # ------------------------------------------------------------------------------------ the runner
@@ -353,8 +357,21 @@ class MvsOptions:
             or a shipped checkpoint).
         weights: a network checkpoint (implies ``network``).
         matching_views: source images each target is matched against.
-        depth_range: ``(near, far)`` to sweep; None: per view, from the sparse points, else
-            triangulated from the poses, else 2-100x the baseline (``idnrefine.mvs.depth_range``).
+        depth_range: ``(near, far)`` to sweep; None: per view, triangulated from the poses (or,
+            with ``plan_from="points"``, from the sparse points first), else 2-100x the baseline
+            (``idnrefine.mvs.depth_range``).
+        plan_from: ``poses`` (default): every view's depth range is triangulated from SIFT matches
+            with its nearest similar views under the known poses, and its matching views are
+            chosen by frustum overlap and baseline (``mvs.views``), whatever the input;
+            ``points``: a COLMAP model's sparse points give the range (2nd-98th percentile of the
+            view's points) and pick the matching views by shared points with a triangulation
+            angle, as COLMAP's ``patch_match_stereo`` does. Measured on hololens-000's tuning
+            split as a COLMAP workspace with SfM points (``benchmarks/realdata.py`` case (c),
+            ``idnrefine mvs`` after the solver, Abs Rel / delta1): ``points`` 0.178 / 0.885,
+            ``poses`` 0.068 / 0.935. The SfM points of a view miss its near surfaces (range
+            near end 1.39 m where triangulation gives 0.83 m: 0.469 -> 0.146 on that view), and
+            the views sharing the most points at >= 1 degree are a video's farther frames, on
+            one side (0.905 -> 0.085 on another view). Posed folders have no points: the same.
         layout: input layout (``auto`` detects it).
         frames: read only these frames of a posed folder (sources come only from these).
     """
@@ -363,11 +380,13 @@ class MvsOptions:
     weights: str | None = None
     matching_views: int = 3
     depth_range: tuple[float, float] | None = None
+    plan_from: str = "poses"
     layout: str = "auto"
     frames: tuple[str, ...] | None = None
 
     def check(self) -> MvsOptions:
         _one_of("predictor", self.predictor, PREDICTORS)
+        _one_of("plan_from", self.plan_from, PLAN_SOURCES)
         if self.weights is not None and self.predictor in ("planesweep", "patchmatch"):
             raise _bad("weights", f"is for the network predictor, not --predictor {self.predictor}")
         _at_least("matching_views", self.matching_views, 1)

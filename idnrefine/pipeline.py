@@ -644,6 +644,7 @@ def _run_locked(
             matching_views=m.matching_views,
             consistency_views=o.num_source_views,
             depth_range=m.depth_range,
+            plan_from=m.plan_from,
             progress=progress,
         )
         sources = plan.consistency

@@ -134,10 +134,21 @@ def refine_view(
     conf_d = res.confidence[0, 0].float().cpu().numpy()
     conf_n = res.confidence_normal[0, 0].float().cpu().numpy()
     filled_by_solver = float(np.mean(np.isfinite(depth) & (depth > 0)))
+    valid_in = np.isfinite(view.depth) & (view.depth > 0)
+    kept_input = filled_by_solver == 0.0 and bool(valid_in.any())
+    if kept_input:
+        # every pixel fell under the hybrid confidence's cut (min_confidence), so the solver had
+        # no depth to start from: keep the input as it is, trusted nowhere (confidence 0), rather
+        # than write an empty map (measured: a PatchMatch view of hololens-000 whose sources
+        # contradicted all of it came out 0 % complete)
+        depth = np.where(valid_in, view.depth, 0.0).astype(np.float32)
+        if view.normal is not None:
+            normal = np.where(valid_in[..., None], view.normal, normal).astype(np.float32)
+        conf_d = np.zeros_like(conf_d)
+        conf_n = np.zeros_like(conf_n)
     depth, normal, conf_d = fill_nearest(depth, normal, conf_d)
     if opt.spread_tau > 0:  # errors gather where the output's depth changes (confidence.spread)
         conf_d = conf_d * spread_confidence(depth, opt.spread_window, opt.spread_tau)
-    valid_in = np.isfinite(view.depth) & (view.depth > 0)
     c_in = c_d[0, 0].cpu().numpy()
     stats = {
         "height": view.height,
@@ -145,6 +156,7 @@ def refine_view(
         "coverage_before": float(valid_in.mean()),
         "coverage_after": float(np.mean(np.isfinite(depth) & (depth > 0))),
         "coverage_solver": filled_by_solver,
+        "kept_input": kept_input,
         "input_confidence_mean": float(c_in[valid_in].mean()) if valid_in.any() else 0.0,
         "rejected": float(np.mean(c_in[valid_in] < 0.1)) if valid_in.any() else 0.0,
         "mean_confidence": float(conf_d.mean()),

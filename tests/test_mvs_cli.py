@@ -164,17 +164,21 @@ def test_bad_inputs_give_one_line(small_dvmvs, tmp_path):
 
 @pytest.mark.slow
 def test_mvs_on_a_colmap_sparse_model(demo_workspace, tmp_path):
-    """A COLMAP workspace: sparse points give the depth range, shared points pick the sources."""
+    """A COLMAP workspace: by default the poses plan the views (triangulated range, frustum-overlap
+    sources); ``--plan-from points`` uses the sparse points for both, as COLMAP does."""
     ws, gt, _ = demo_workspace
-    out = tmp_path / "out"
-    _run(["mvs", str(ws), "-o", str(out), "--device", "cpu", "--iterations", "3", "--matching-views", "2",
-          "--targets", "view_001.png", "--targets", "view_003.png"])
-    s = json.loads((out / "summary.json").read_text())
-    assert sorted(s["refined"]) == ["view_001.png", "view_003.png"]
-    assert all(v["rule"] == "sparse-points" for v in s["per_view"].values())
-    _run(["eval", str(out), str(gt)])
-    ev = json.loads((out / "eval.json").read_text())
-    assert ev["matched"] == 2 and ev["mean"]["abs_rel"] < 0.1, ev["mean"]
+    for plan_from, rule in (("poses", "triangulated"), ("points", "sparse-points")):
+        out = tmp_path / plan_from
+        args = ["mvs", str(ws), "-o", str(out), "--device", "cpu", "--iterations", "3", "--matching-views", "2",
+                "--targets", "view_001.png", "--targets", "view_003.png"]
+        _run(args + (["--plan-from", plan_from] if plan_from != "poses" else []))
+        s = json.loads((out / "summary.json").read_text())
+        assert sorted(s["refined"]) == ["view_001.png", "view_003.png"]
+        assert s["options"]["mvs"]["plan_from"] == plan_from
+        assert all(v["rule"] == rule for v in s["per_view"].values()), s["per_view"]
+        _run(["eval", str(out), str(gt)])
+        ev = json.loads((out / "eval.json").read_text())
+        assert ev["matched"] == 2 and ev["mean"]["abs_rel"] < 0.1, (plan_from, ev["mean"])
 
 
 def test_train_command_writes_a_checkpoint(tmp_path):

@@ -139,3 +139,49 @@ def test_plan_checks_each_target_against_three_of_its_sources():
     for v in scene.views[1:3]:
         assert plan.consistency[v.name] == plan.sources[v.name][:3]
         assert all(n in plan.sources for n in plan.consistency[v.name])  # each gets a prediction
+
+
+def test_plan_from_poses_ignores_the_sparse_points_and_points_uses_them():
+    """``plan_from="poses"`` (the default) plans a scene with SfM points exactly as the same scene
+    without them; ``"points"`` takes the range from the points; a bad value is refused."""
+    from idnrefine.errors import IdnError
+    from idnrefine.mvs.stage import plan_views
+    from idnrefine.options import MvsOptions
+
+    scene = make_demo_scene(4, num_views=5, width=96, height=72, num_points=200).scene
+    assert scene.points is not None and len(scene.points) > 0
+    targets = scene.views[1:3]
+    poses = plan_views(scene, targets, matching_views=2, consistency_views=2)
+    bare = dataclasses.replace(scene, points=None)
+    assert poses == plan_views(bare, [bare.views[1], bare.views[2]], matching_views=2, consistency_views=2)
+    assert all(r["rule"] != "sparse-points" for r in poses.ranges.values())
+    points = plan_views(scene, targets, matching_views=2, consistency_views=2, plan_from="points")
+    assert all(points.ranges[v.name]["rule"] == "sparse-points" for v in targets)
+    assert MvsOptions().plan_from == "poses"
+    with pytest.raises(IdnError, match="--plan-from"):
+        MvsOptions(plan_from="sfm").check()
+    with pytest.raises(ValueError, match="plan_from"):
+        plan_views(scene, targets, matching_views=2, consistency_views=2, plan_from="sfm")
+
+
+def test_a_view_whose_every_pixel_is_cut_keeps_its_input_untrusted(room):
+    """No source can vouch for the target (they measured nothing: ``unobserved=0``), so every hybrid
+    value falls under ``min_confidence``, the solver gets no depth, and the output is the input
+    (nearest-filled), confidence 0, not an empty map."""
+    t, a, b = room.views[1], room.views[0], room.views[2]
+    d = t.gt_depth.astype(np.float32).copy()
+    d[:, :20] = 0  # a hole, to be nearest-filled
+    initial = {"depth": d, "normal": np.tile(np.float32([0, 0, -1]), d.shape + (1,)),
+               "confidence": np.ones_like(d)}
+    wrong = [dataclasses.replace(v, depth=np.zeros_like(v.gt_depth, dtype=np.float32)) for v in (a, b)]
+    r = refine_view(prediction_view(t, initial), wrong, consistency=MVS_CONSISTENCY,
+                    solver=dataclasses.replace(RUN_SOLVER, iterations=2))
+    assert r.stats["coverage_solver"] == 0.0 and r.stats["kept_input"]
+    assert (r.input_confidence == 0).all() and (r.confidence == 0).all()
+    assert np.all(r.depth > 0), "complete: the hole is nearest-filled"
+    assert np.array_equal(r.depth[d > 0], d[d > 0])
+    # the usual case is untouched: agreeing sources, the solver's own output
+    right = [dataclasses.replace(v, depth=v.gt_depth.astype(np.float32)) for v in (a, b)]
+    ok = refine_view(prediction_view(t, initial), right, consistency=MVS_CONSISTENCY,
+                     solver=dataclasses.replace(RUN_SOLVER, iterations=2))
+    assert not ok.stats["kept_input"] and ok.stats["coverage_solver"] > 0.5

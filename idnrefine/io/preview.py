@@ -132,7 +132,9 @@ def _visible(panel: np.ndarray, depth: np.ndarray) -> np.ndarray:
         return panel
     grown = cv2.dilate(valid.astype(np.uint8), np.ones((5, 5), np.uint8)).astype(bool)
     # each dot takes the colour of its nearest point
-    idx = cv2.distanceTransformWithLabels((~valid).astype(np.uint8), cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)[1]
+    hole = (~valid).astype(np.uint8)
+    labels = cv2.distanceTransformWithLabels(hole, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)[1]
+    idx = np.asarray(labels, dtype=np.intp)  # an index array (the stubs type the labels loosely)
     ys, xs = np.nonzero(valid)
     lut = np.zeros((idx.max() + 1, 3), np.uint8)
     lut[idx[ys, xs]] = panel[ys, xs]

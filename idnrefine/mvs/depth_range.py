@@ -3,8 +3,10 @@
 In order of preference:
 
 1. ``--depth-range MIN MAX`` from the user;
-2. the sparse points the view observes (a COLMAP model): the 2nd-98th percentile of their depths,
-   widened by :data:`NEAR_MARGIN`, :data:`FAR_MARGIN`;
+2. the sparse points the view observes (a COLMAP model), only where the scene handed in carries
+   them (``MvsOptions.plan_from="points"``; the default plans from the poses, because a view's SfM
+   points miss its near surfaces): the 2nd-98th percentile of their depths, widened by
+   :data:`NEAR_MARGIN`, :data:`FAR_MARGIN`;
 3. triangulation from the poses alone: SIFT matches between the target and its best source view
    (ratio test, then the epipolar constraint of the *known* relative pose), triangulated with the
    known poses; the 2nd-98th percentile of the positive depths, widened by :data:`NEAR_MARGIN`, :data:`FAR_MARGIN`;

@@ -157,12 +157,14 @@ def plan_views(
     matching_views: int,
     consistency_views: int,
     depth_range: tuple[float, float] | None = None,
+    plan_from: str = "poses",
     progress: Progress | None = None,
 ) -> ViewPlan:
     """Depth ranges, matching views and consistency views for ``targets``.
 
     ``matching_views`` and ``consistency_views`` are ``MvsOptions.matching_views`` and
-    ``RunOptions.num_source_views`` (documented there).
+    ``RunOptions.num_source_views``; ``plan_from`` is ``MvsOptions.plan_from`` (``poses`` or
+    ``points``; documented there, with the measurement).
 
     The selector judges overlap from a view's depth range, so ranges come first: the user's, or one
     triangulated from the nearest similar-looking views (:func:`range_candidates`, no selection
@@ -171,8 +173,15 @@ def plan_views(
     """
     from idnrefine.confidence import select_source_views
 
+    if plan_from not in ("poses", "points"):
+        raise ValueError(f"plan_from must be 'poses' or 'points', got {plan_from!r}")
     progress = progress or _noop
     by_name = {v.name: v for v in scene.views}
+    # the sparse points decide the range and the selection only when asked to (MvsOptions.plan_from)
+    use_points = (
+        plan_from == "points" and scene.points is not None and all(v.point_ids is not None for v in scene.views)
+    )
+    ranged = scene if use_points else dataclasses.replace(scene, points=None)
     ranges: dict[str, dict] = {}
 
     def add_ranges(views: Sequence[View]) -> None:
@@ -180,15 +189,13 @@ def plan_views(
             progress("depth range", i, len(views))
             if v.name in ranges:
                 continue
-            (near, far, typical), rule = auto_depth_range(v, range_candidates(v, scene.views), scene)
+            (near, far, typical), rule = auto_depth_range(v, range_candidates(v, scene.views), ranged)
             if depth_range is not None:
                 # the user's range; the typical depth still comes from the scene where measured
                 assumed = rule == "assumed"
                 near, far, rule = float(depth_range[0]), float(depth_range[1]), "user"
                 typical = float(np.sqrt(near * far)) if assumed else float(np.clip(typical, near, far))
             ranges[v.name] = {"range": [float(near), float(far)], "typical": float(typical), "rule": rule}
-
-    use_points = scene.points is not None and all(v.point_ids is not None for v in scene.views)
 
     def select(names: list[str]) -> dict[str, list[str]]:
         if use_points:
