@@ -25,7 +25,7 @@ from idnrefine.errors import IdnError
 from idnrefine.mvs.depth_range import auto_depth_range, range_candidates
 from idnrefine.mvs.prediction import Prediction, Predictor
 from idnrefine.mvs.views import select_sources
-from idnrefine.options import MVS_CONSISTENCY
+from idnrefine.options import MVS_CONSISTENCY, PLAN_SOURCES
 from idnrefine.records import Scene, View
 from idnrefine.resample import match_size
 from idnrefine.tensors import map_tensor, matrix_tensor
@@ -173,8 +173,8 @@ def plan_views(
     """
     from idnrefine.confidence import select_source_views
 
-    if plan_from not in ("poses", "points"):
-        raise ValueError(f"plan_from must be 'poses' or 'points', got {plan_from!r}")
+    if plan_from not in PLAN_SOURCES:
+        raise ValueError(f"plan_from must be one of {PLAN_SOURCES}, got {plan_from!r}")
     progress = progress or _noop
     by_name = {v.name: v for v in scene.views}
     # the sparse points decide the range and the selection only when asked to (MvsOptions.plan_from)
