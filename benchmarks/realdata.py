@@ -56,6 +56,7 @@ from idnrefine.io.colmap import read_image  # noqa: E402
 from idnrefine.io.maps import load_map  # noqa: E402
 from idnrefine.io.preview import colorize_depth, strip_range  # noqa: E402
 from idnrefine.mvs.depth_range import FAR_MARGIN, NEAR_MARGIN, RANGE_PERCENTILE  # noqa: E402
+from idnrefine.options import PLAN_SOURCES  # noqa: E402
 
 DATA = ROOT.parent / "shared" / "data" / "hololens-000"
 TUM = ROOT.parent / "shared" / "data" / "tum-frame"
@@ -905,6 +906,11 @@ def case_dir(cache: Path, split: str, nviews: int, window: int) -> Path:
 MVS_EXTRA: list[str] = []
 
 
+def mvs_args(ws_b: Path, out: Path, refs: list[str]) -> list[str]:
+    """Case (c)'s ``idnrefine mvs`` command line (run by (c) itself, or by (f) when (c) has not run)."""
+    return ["mvs", str(ws_b), "-o", str(out), "--device", "cpu", *target_flags(refs), *MVS_EXTRA]
+
+
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", default=str(DATA))
@@ -918,7 +924,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--skip-mvs", action="store_true",
                     help="leave cases (c) and (f) out (idnrefine mvs: a few s per view)")
     ap.add_argument("--rebuild", action="store_true", help="rebuild this split's inputs and rerun the CLI")
-    ap.add_argument("--plan-from", choices=("poses", "points"), default=None,
+    ap.add_argument("--plan-from", choices=PLAN_SOURCES, default=None,
                     help="pass --plan-from to case (c)'s idnrefine mvs (default: the CLI's own, poses)")
     ap.add_argument("--sfm-window", type=int, default=0,
                     help="SfM on the frames within this many of a reference only (quick runs; 0: the whole split)")
@@ -1092,8 +1098,7 @@ def run_case(
         from idnrefine.io.workspace import WorkspaceLayout
 
         views = refs
-        run = cached_run(out, ["mvs", str(ws_b), "-o", str(out), "--device", "cpu", *target_flags(views), *MVS_EXTRA], views,
-                         rebuild)
+        run = cached_run(out, mvs_args(ws_b, out, views), views, rebuild)
         lay = WorkspaceLayout(out)
         preds = {n: lay.load_prediction(n) for n in views}
         inputs = {n: CaseInput(p["depth"], p["confidence"], p["normal"]) for n, p in preds.items()}
@@ -1333,7 +1338,7 @@ def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuil
     from idnrefine.io.mvsnet import read_mvsnet
 
     c_out = base / "c" / "out"
-    cached_run(c_out, ["mvs", str(ws_b), "-o", str(c_out), "--device", "cpu", *target_flags(refs), *MVS_EXTRA], refs, rebuild)
+    cached_run(c_out, mvs_args(ws_b, c_out, refs), refs, rebuild)
     folder = base / "f"
     ws, out = folder / "workspace", folder / "out"
     if rebuild or not (ws / "build.json").is_file():
