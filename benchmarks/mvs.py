@@ -39,7 +39,7 @@ sys.path.insert(0, str(ROOT))
 from idnrefine.evaluation.metrics import aggregate, depth_metrics  # noqa: E402
 from idnrefine.io.posed import read_posed  # noqa: E402
 from idnrefine.mvs import depth_range  # noqa: E402
-from idnrefine.mvs.patchmatch import PatchMatchConfig, PatchMatchPredictor  # noqa: E402
+from idnrefine.mvs.patchmatch import PatchMatchConfig, PatchMatchPredictor, PatchMatchStage  # noqa: E402
 from idnrefine.mvs.planesweep import PlaneSweepConfig  # noqa: E402
 from idnrefine.mvs.predictor import PlaneSweepPredictor, load_predictor  # noqa: E402
 from idnrefine.mvs.stage import plan_views, predict_view, prediction_view  # noqa: E402
@@ -111,7 +111,8 @@ def main() -> None:
                     help="comma-separated: planesweep, patchmatch (each with and without the solver)")
     ap.add_argument("--pm-sources", type=int, default=None,
                     help="source views of PatchMatch (default: --sources); consistency views stay the same")
-    ap.add_argument("--pm", default="", help="PatchMatchConfig overrides, e.g. 'range_widen=1.5,conf_sigma=0.3'")
+    ap.add_argument("--pm", default="", help="PatchMatchConfig overrides, e.g. 'range_widen=1.5,conf_sigma=0.3'; "
+                    "stages as scale:iterations joined by '/', e.g. 'stages=0.5:4/1:1'")
     ap.add_argument("--bar", action="store_true",
                     help="the 12 reference frames of benchmarks/realdata.py for the split (the issue's bar)")
     ap.add_argument("--cache", default=None, help="keep initial predictions here (rerun the solver stage only)")
@@ -152,6 +153,8 @@ def main() -> None:
     if args.pm:
         kv = dict(x.split("=") for x in args.pm.split(","))
         def conv(k: str, v: str):
+            if k == "stages":
+                return tuple(PatchMatchStage(float(a), int(b)) for a, b in (x.split(":") for x in v.split("/")))
             old = getattr(pm_cfg, k)
             return v in ("1", "true", "True") if isinstance(old, bool) else type(old)(v)
 

@@ -7,9 +7,9 @@ model with the known poses, ``stereo/{depth,normal}_maps/*.bin``, ``patch-match.
 - (a) ``stereo``: OpenCV StereoSGBM on pairs rectified with the given relative poses, left-right check and
   speckle filter on, written as ``.geometric.bin`` with plane-fit normals;
 - (b) ``sparse``: pycolmap SIFT, sequential matching, triangulated with the known poses held fixed; no maps;
-- (c) ``mvs``: ``idnrefine mvs`` on the sparse workspace (its own plane-sweep prediction, then its solver);
+- (c) ``mvs``: ``idnrefine mvs`` on the sparse workspace (its own prediction, PatchMatch by default, then its solver);
 - (d) ``speckled``: SGBM without left-right check, speckle filter or uniqueness test, ``.photometric.bin``;
-- (f) ``network``: case (c)'s plane-sweep prediction (depth, confidence) of the references and their source
+- (f) ``network``: case (c)'s prediction (depth, confidence) of the references and their source
   views, every 4th pixel (1/4 resolution, as MVSNet writes ``depth_est``), written in the MVSNet layout by
   ``idnrefine.io.mvsnet`` (full-size cams and images, ``pair.txt``); run with ``idnrefine refine`` and scored
   at the image's resolution beside the field's probability + geometric filter (MVSNet_pytorch ``eval.py``).
@@ -74,7 +74,7 @@ CASES = {
     "c": "idnrefine mvs",
     "d": "speckled (SGBM, unfiltered)",
     "e": "TUM frame, 30 % of its depth hidden in blobs (single view, no pose, no split; extra)",
-    "f": "network-style (plane-sweep depth + confidence in the MVSNet layout, 1/4 resolution)",
+    "f": "network-style (mvs depth + confidence in the MVSNet layout, 1/4 resolution)",
 }
 FRACTIONS = np.arange(1, 11) / 10.0  # sparsification: the most confident 10 %, 20 %, ..., 100 %
 
@@ -991,7 +991,7 @@ Case (f): every method runs on the 1/4 maps as read_mvsnet reads them; each resu
 pixels by nearest upsampling (map pixel i is image pixel 4 i) and scored there. The probability filter is
 MVSNet_pytorch eval.py's filter_depth (confidence > 0.8, < 1 px and < 1 % against each pair.txt source, at
 least N of its pair.txt sources agreeing: 3, more for a reference that is also another's source; the
-reference's own depth, not the average); the confidence is the plane sweep's,
+reference's own depth, not the average); the confidence is idnrefine mvs's predictor's,
 not a calibrated probability."""
 
 
@@ -1176,7 +1176,7 @@ def net_name(name: str) -> str:
 
 
 def build_network(seq: Recording, mvs_out: Path, refs: list[str], ws: Path) -> dict:
-    """Case (f)'s input: ``idnrefine mvs``'s cached plane-sweep prediction (depth, confidence) of the references
+    """Case (f)'s input: ``idnrefine mvs``'s cached prediction (depth, confidence) of the references
     and of the source views it predicted them with, at 1/4 resolution, written by ``idnrefine.io.mvsnet``.
 
     ``write_mvsnet`` writes ``depth_est/``, ``confidence/``, ``pair.txt`` (each reference's sources are its
@@ -1184,7 +1184,7 @@ def build_network(seq: Recording, mvs_out: Path, refs: list[str], ws: Path) -> d
     the maps' size; the cams are then rewritten at the image's size (``K`` as given) and ``images/`` holds the
     full-size frames (links), the layout MVSNet_pytorch and PatchmatchNet read (full-size cams and images,
     1/4 maps), so the reader's rescaling (``K[:2] *= 1/4``) is what puts the maps back on their rays. The
-    confidence is the plane sweep's, not a calibrated probability (see the docs)."""
+    confidence is the mvs predictor's, not a calibrated probability (see the docs)."""
     from idnrefine.io.mvsnet import cam_text, read_cam, write_mvsnet
     from idnrefine.io.workspace import WorkspaceLayout
     from idnrefine.records import View

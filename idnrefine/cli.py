@@ -617,7 +617,8 @@ def demo_cmd(out, seed, device):
     type=click.Choice(list(PREDICTORS)),
     default=_MVS.predictor,
     show_default=True,
-    help="auto: the shipped network if any, else the plane sweep; patchmatch: PatchMatch stereo (CPU).",
+    help="auto: the shipped network if any, else patchmatch (PatchMatch stereo, CPU); planesweep: "
+    "the plane sweep (torch, CPU or CUDA; about half the time).",
 )
 @click.option("--weights", default=_MVS.weights, help="Network checkpoint (implies the network predictor).")
 @click.option(

@@ -352,9 +352,13 @@ class MvsOptions:
     """The predictor stage of ``idnrefine mvs`` (initial depth, normal, confidence from the images).
 
     Attributes:
-        predictor: ``auto`` (the shipped network if any, else the plane sweep), ``planesweep``,
-            ``patchmatch`` (:mod:`idnrefine.mvs.patchmatch`, CPU) or ``network`` (needs ``weights``
-            or a shipped checkpoint).
+        predictor: ``auto`` (the shipped network if any, else PatchMatch), ``patchmatch``
+            (:mod:`idnrefine.mvs.patchmatch`, CPU), ``planesweep`` (:mod:`idnrefine.mvs.planesweep`,
+            torch: CPU or CUDA; half PatchMatch's time) or ``network`` (needs ``weights`` or a
+            shipped checkpoint). PatchMatch is the default since it measured better after the
+            solver on the tuning frames of both benchmarks (docs/mvs.md): a posed folder 0.058 /
+            0.955 against 0.067 / 0.936 Abs Rel / delta1, a COLMAP workspace 0.060 / 0.953
+            against 0.068 / 0.934; at 1.9-2.1x the sweep's time (8.9-9.5 s per 640x480 view).
         weights: a network checkpoint (implies ``network``).
         matching_views: source images each target is matched against.
         depth_range: ``(near, far)`` to sweep; None: per view, triangulated from the poses (or,

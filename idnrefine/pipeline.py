@@ -694,7 +694,7 @@ def _run_locked(
                 predictions[n] = got
         from idnrefine.mvs.predictor import predictor_name as _pname
 
-        predictor_name = getattr(predictor, "name", None) or _pname(m)
+        predictor_name = getattr(predictor, "name", None) or _pname(m, dev)
 
     # the PNG scale: the workspace's own on resume, else from this run's (plausible) input depths
     depth_scale = None if o.overwrite else ow.read_depth_scale()

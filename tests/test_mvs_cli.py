@@ -41,7 +41,7 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
               "--iterations", "3"])
     assert "4 views (4 refined" in r.output
     s = json.loads((out / "summary.json").read_text())
-    assert s["predictor"] == "planesweep" and s["views"] == 4 and s["command"] == "mvs"
+    assert s["predictor"] == "patchmatch" and s["views"] == 4 and s["command"] == "mvs"  # auto, no network
     assert all(v["rule"] == "triangulated" and len(v["matching_views"]) == 2 for v in s["per_view"].values())
     ws = read_output_workspace(out)
     assert [v.name for v in ws.views] == sorted(s["targets"])

@@ -92,6 +92,13 @@ def test_a_source_that_sees_something_else_does_not_vote(room):
 
 
 def test_predictor_and_options_select_patchmatch(synthetic_plane_scene):
+    # auto without a shipped network: PatchMatch on the CPU, the plane sweep on CUDA (no PatchMatch there)
+    assert predictor_name(MvsOptions()) == "patchmatch" and load_predictor(MvsOptions()).name == "patchmatch"
+    assert predictor_name(MvsOptions(), "cuda") == "planesweep"
+    assert load_predictor(MvsOptions(), device="cuda").name == "planesweep"  # built on the CPU: no GPU needed
+    assert load_predictor(MvsOptions(predictor="patchmatch"), device="cuda").name == "patchmatch"  # as asked
+    assert predictor_name(MvsOptions(predictor="planesweep")) == "planesweep"
+    assert load_predictor(MvsOptions(predictor="planesweep")).name == "planesweep"
     assert MvsOptions(predictor="patchmatch").check().predictor == "patchmatch"
     assert predictor_name(MvsOptions(predictor="patchmatch")) == "patchmatch"
     assert load_predictor(MvsOptions(predictor="patchmatch")).name == "patchmatch"
@@ -134,3 +141,23 @@ def test_cli_mvs_predictor_patchmatch_end_to_end(tmp_path):
     assert r.exit_code == 0, (r.output, r.exception)
     ev = json.loads((out / "eval.json").read_text())
     assert ev["mean"]["abs_rel"] < 0.08 and ev["mean"]["delta1"] > 0.85, ev["mean"]
+
+
+def test_a_near_end_close_to_the_camera_does_not_cut_the_far_depths(room):
+    """The range's end margin is relative to each end. As a fraction of the whole inverse-depth
+    range (the old rule), a near end 20x closer than the scene made the margin most of the far
+    end's inverse depth: here no pixel was left confident (measured 0 %), as a hololens check view
+    with a triangulated near end of 0.09 m came out untrusted everywhere."""
+    t = room.views[1]
+    sources = [room.views[0], room.views[2], room.views[3]]
+    g = t.gt_depth[t.gt_depth > 0]
+    srcs = np.stack([_gray(s.image) for s in sources])
+    T = np.stack([s.cam_from_world @ np.linalg.inv(t.cam_from_world) for s in sources])
+    Ks = np.stack([s.K for s in sources])
+    r = patch_match(_gray(t.image), srcs, t.K, Ks, T, float(g.min() / 20), float(g.max() * 1.5), QUICK)
+    m = (r.confidence > 0.5) & (t.gt_depth > 0)
+    far = t.gt_depth > np.percentile(g, 75)
+    assert m.mean() > 0.5, m.mean()
+    assert (m & far).sum() > 0.5 * far.sum(), ((m & far).sum(), far.sum())
+    rel = np.abs(r.depth - t.gt_depth)[m] / t.gt_depth[m]
+    assert np.median(rel) < 0.01, np.median(rel)

@@ -10,7 +10,7 @@ Public API (imported lazily, so ``import idnrefine.mvs`` stays light)::
     patch_match(gray, sources, K, K_src, src_from_tgt, near, far, config)    # numpy, CPU (numba)
     PlaneSweepConfig, PlaneSweepPredictor, PatchMatchConfig, PatchMatchPredictor,
     NetworkPredictor, IDNMVSNet, NetworkConfig
-    load_predictor(MvsOptions(...))               # the plane sweep, the shipped network or a checkpoint
+    load_predictor(MvsOptions(...))               # PatchMatch (auto, CPU), the plane sweep, a network
     idnrefine.mvs.train.train(config)             # idnrefine train (a submodule, not re-exported)
 """
 

@@ -87,7 +87,10 @@ class PatchMatchConfig:
     """Parameters of :func:`patch_match` (ACMH's values where it has one).
 
     Attributes:
-        stages: coarse-to-fine stages, coarse first; the first starts from random planes.
+        stages: coarse-to-fine stages, coarse first; the first starts from random planes. 4 at
+            half size, 1 at full size: the 12 tuning frames of the bar, Abs Rel / δ1 after the
+            solver, 0.058 / 0.955 against 0.059 / 0.952 with 2 at full size, ~1.4x faster;
+            3 + 1: 0.061 / 0.953.
         window: half-width of the matching window in pixels (ACMH: 5, i.e. 11x11).
         step: sampling step inside the window (ACMH: 2; 36 samples at window 5).
         sigma_spatial, sigma_color: bilateral weights' spatial (px) and intensity (0-255) scales
@@ -106,8 +109,13 @@ class PatchMatchConfig:
             triangulation missed). The far end stays: widening it ×2 too let weakly textured pixels
             settle far away with confidence (2 tuning frames: 0.174 Abs Rel after the solver, the
             confident misses 1.5-10x too far), as parallax vanishes there.
-        end_margin: confidence is 0 within this fraction of the inverse-depth range of either end
-            (a minimum there is the range's edge, not a match; the plane sweep's rule).
+        end_margin: confidence is 0 where the depth is within this fraction of either end of the
+            range (a minimum there is the range's edge, not a match). Relative to each end, not
+            to the whole inverse-depth range (the plane sweep's rule): with a near end close to
+            the camera that fraction of the range was most of the far end's inverse depth and
+            zeroed every depth beyond 2 m of a check view (00357, triangulated near 0.09 m).
+            Tuning frames, Abs Rel after the solver: 0.02 0.060, 0.1 0.059, 0.3 0.059 (the old
+            rule 0.058).
         min_texture: target 7x7 intensity std (0-255) below which the confidence is 0 (the plane
             sweep's gate).
         conf_sigma: confidence ``exp(-c^2 / (2 conf_sigma^2))`` of the final weighted cost ``c``...
@@ -118,7 +126,7 @@ class PatchMatchConfig:
     """
 
     stages: Sequence[PatchMatchStage] = field(
-        default_factory=lambda: (PatchMatchStage(0.5, 4), PatchMatchStage(1.0, 2))
+        default_factory=lambda: (PatchMatchStage(0.5, 4), PatchMatchStage(1.0, 1))
     )
     window: int = 5
     step: int = 2
@@ -133,7 +141,7 @@ class PatchMatchConfig:
     perturbation: float = 0.1
     fine_perturbation: float = 0.02
     range_widen: float = 2.0
-    end_margin: float = 0.02
+    end_margin: float = 0.1
     min_texture: float = 1.0
     conf_sigma: float = 0.35
     min_views: int = 2
@@ -668,8 +676,8 @@ def patch_match(
     judged = cost < MAX_COST - 1e-6
     conf = np.exp(-(cost**2) / (2 * cfg.conf_sigma**2)) * np.minimum(1.0, nviews / cfg.min_views)
     inv = 1.0 / np.maximum(depth, 1e-12)
-    margin = cfg.end_margin * (inv_near - inv_far)
-    inside = (inv > inv_far + margin) & (inv < inv_near - margin)
+    # relative to each end (the docstring of end_margin)
+    inside = (inv > inv_far * (1.0 + cfg.end_margin)) & (inv < inv_near / (1.0 + cfg.end_margin))
     conf = np.where(textured & judged & inside, conf, 0.0)
     return PatchMatchResult(
         depth=np.where(judged, depth, 0.0).astype(np.float32),

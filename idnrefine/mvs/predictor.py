@@ -50,22 +50,26 @@ def load_predictor(
     """The predictor that :class:`~idnrefine.options.MvsOptions` asks for.
 
     ``predictor="auto"`` is the shipped network checkpoint when one is shipped in
-    ``idnrefine/mvs/weights/``, else the plane sweep; ``weights`` loads the network from that
-    checkpoint; ``patchmatch`` is :class:`~idnrefine.mvs.patchmatch.PatchMatchPredictor`. A string
-    or path instead of options is a checkpoint (``"planesweep"``, ``"patchmatch"``: those).
+    ``idnrefine/mvs/weights/``, else PatchMatch (:class:`~idnrefine.mvs.patchmatch.PatchMatchPredictor`:
+    better than the plane sweep after the solver on both tuning benchmarks, docs/mvs.md), or the
+    plane sweep on a CUDA ``device`` (PatchMatch runs on the CPU only). ``weights`` loads the
+    network from that checkpoint. A string or path instead of options is a checkpoint
+    (``"planesweep"``, ``"patchmatch"``: those).
     """
     if options is None:
         options = MvsOptions()
     elif not isinstance(options, MvsOptions):
         spec = str(options)
         options = MvsOptions(predictor=spec) if spec in ("planesweep", "patchmatch") else MvsOptions(weights=spec)
-    if options.predictor == "patchmatch":
-        from idnrefine.mvs.patchmatch import PatchMatchPredictor  # numba kernels: loaded only when asked
+    if options.predictor == "planesweep":
+        return PlaneSweepPredictor()
+    weights = network_weights(options)
+    if weights is None and options.predictor == "auto" and torch.device(device).type == "cuda":
+        return PlaneSweepPredictor()  # PatchMatch has no CUDA path; the sweep's torch code has
+    if weights is None:  # patchmatch, or auto without a shipped network
+        from idnrefine.mvs.patchmatch import PatchMatchPredictor  # numba kernels: loaded only when used
 
         return PatchMatchPredictor()
-    weights = network_weights(options)
-    if weights is None:
-        return PlaneSweepPredictor()
     from idnrefine.mvs.network import NetworkPredictor
 
     return NetworkPredictor.from_checkpoint(weights, device=device, num_planes=num_planes)
@@ -86,11 +90,14 @@ def network_weights(options: MvsOptions) -> str | Path | None:
     return weights
 
 
-def predictor_name(options: MvsOptions) -> str:
+def predictor_name(options: MvsOptions, device: str | torch.device = "cpu") -> str:
     """The name of the predictor :func:`load_predictor` would return, without loading it."""
-    if options.predictor == "patchmatch":
-        return "patchmatch"
+    if options.predictor == "planesweep":
+        return PlaneSweepPredictor.name
     try:
-        return PlaneSweepPredictor.name if network_weights(options) is None else "network"
+        if network_weights(options) is not None:
+            return "network"
+        cuda = options.predictor == "auto" and torch.device(device).type == "cuda"
+        return PlaneSweepPredictor.name if cuda else "patchmatch"
     except IdnError:  # --predictor network without a checkpoint: named as asked
         return "network"

@@ -222,7 +222,9 @@ def _d_kernel(
         fb_den = np.zeros(w, dt)
         fb_vouch = np.zeros(w, dt)
         step = np.empty(3, dt)
+        holes = False
         for x in range(w):
+            holes |= depth[y, x] <= 0.0
             qx = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
             qy = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
             qz = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
@@ -268,37 +270,56 @@ def _d_kernel(
                 nx = NX[i]
                 ny = NY[i]
                 nz = NZ[i]
-                c_dj = CD[i]
                 pden = nx * RX[i] + ny * RY[i] + nz * RZ[i]
                 pnum = nx * (RX[i] + sx) + ny * (RY[i] + sy) + nz * (RZ[i] + sz)
                 front = pden < LIM[i]
-                ratio = pnum / (pden if front else minus_one)
-                # the range test also rejects inf and NaN, i.e. it is the reference's isfinite too;
-                # bitwise & (no short circuit) keeps the loop free of branches
-                has_j = d_j > zero
-                ok = front & (ratio > r_min) & (ratio < r_max) & has_j
+                pd = pden if front else minus_one
+                # r_min < pnum / pd < r_max without dividing (pd < 0 flips the tests): the loop's
+                # divisions were its cost (3 -> 1 per neighbour: 1.1-1.25x, measured). NaN and inf
+                # fail these tests as they failed the ratio's (the reference's isfinite); bitwise &
+                # (no short circuit) keeps the loop free of branches
+                ok = front & (pnum < r_min * pd) & (pnum > r_max * pd) & (d_j > zero)
                 c_nj = CN[i]
-                # blend: weight c_d w (not c_d c_n w), slope scaled by c_n (steps.d_step)
+                # blend: weight c_d w (not c_d c_n w), slope scaled by c_n (steps.d_step); the
+                # blended ratio eff = ratio - b (ratio - 1), b = bl (1 - s_j), times pd:
                 g = c_nj + bl * (one - c_nj)
-                s_j = min(c_nj * inv_full, one)
-                eff = ratio - bl * (one - s_j) * (ratio - one)
-                cw = c_dj * g * a
+                b = bl * (one - min(c_nj * inv_full, one))
+                e_pd = pnum * (one - b) + b * pd
+                cw = CD[i] * g * a
                 wv = cw if ok else zero
-                fb = cw if (has_j & (ok ^ True)) else zero
-                ca = c_dj * a
-                val = d_j * eff
-                if inverse:  # loop-invariant: LLVM unswitches it; the selects keep 1/0 out
-                    val = one / (val if ok else one)
-                    d_v = one / (d_j if has_j else one)
+                if inverse:  # loop-invariant: LLVM unswitches it; 1 / (d_j eff) = pd / (d_j eff pd)
+                    val = (pd if ok else one) / (d_j * e_pd if ok else one)
                 else:
-                    d_v = d_j
+                    val = d_j * e_pd / pd
                 NUM[i] += wv * val
                 DEN[i] += wv
-                VO[i] += ca if wv > zero else zero
-                FN[i] += fb * d_v
-                FD[i] += fb
-                FV[i] += ca if fb > zero else zero
+                VO[i] += CD[i] * a if wv > zero else zero
                 TO[i] += a
+            if holes:
+                # the fallback of a pixel without depth that no plane reached: the mean depth of
+                # the neighbours that have one. Only rows with such a pixel need it (few, after
+                # the first iterations), so it is a second pass rather than 3 more sums in the first
+                for i in range(x1 - x0):
+                    a = A[i]
+                    d_j = DJ[i]
+                    nx = NX[i]
+                    ny = NY[i]
+                    nz = NZ[i]
+                    pden = nx * RX[i] + ny * RY[i] + nz * RZ[i]
+                    pnum = nx * (RX[i] + sx) + ny * (RY[i] + sy) + nz * (RZ[i] + sz)
+                    front = pden < LIM[i]
+                    pd = pden if front else minus_one
+                    has_j = d_j > zero
+                    ok = front & (pnum < r_min * pd) & (pnum > r_max * pd) & has_j
+                    c_nj = CN[i]
+                    fb = CD[i] * (c_nj + bl * (one - c_nj)) * a if (has_j & (ok ^ True)) else zero
+                    if inverse:
+                        d_v = one / (d_j if has_j else one)
+                    else:
+                        d_v = d_j
+                    FN[i] += fb * d_v
+                    FD[i] += fb
+                    FV[i] += CD[i] * a if fb > zero else zero
         # epilogue without branches (selects; a discarded division by 0 is harmless under
         # error_model="numpy"), so that it vectorises too
         for x in range(w):
