@@ -9,7 +9,8 @@ model with the known poses, ``stereo/{depth,normal}_maps/*.bin``, ``patch-match.
 - (b) ``sparse``: pycolmap SIFT, sequential matching, triangulated with the known poses held fixed; no maps;
 - (c) ``mvs``: ``idnrefine mvs`` on the sparse workspace (its own prediction, PatchMatch by default, then its solver);
 - (d) ``speckled``: SGBM without left-right check, speckle filter or uniqueness test, ``.photometric.bin``;
-- (f) ``network``: case (c)'s prediction (depth, confidence) of the references and their source
+- (f) ``network``: case (c)'s command with the plane sweep pinned (``NETWORK_STAND_IN``): its prediction
+  (depth, confidence) of the references and their source
   views, every 4th pixel (1/4 resolution, as MVSNet writes ``depth_est``), written in the MVSNet layout by
   ``idnrefine.io.mvsnet`` (full-size cams and images, ``pair.txt``); run with ``idnrefine refine`` and scored
   at the image's resolution beside the field's probability + geometric filter (MVSNet_pytorch ``eval.py``).
@@ -74,7 +75,7 @@ CASES = {
     "c": "idnrefine mvs",
     "d": "speckled (SGBM, unfiltered)",
     "e": "TUM frame, 30 % of its depth hidden in blobs (single view, no pose, no split; extra)",
-    "f": "network-style (mvs depth + confidence in the MVSNet layout, 1/4 resolution)",
+    "f": "network-style (plane-sweep depth + confidence in the MVSNet layout, 1/4 resolution)",
 }
 FRACTIONS = np.arange(1, 11) / 10.0  # sparsification: the most confident 10 %, 20 %, ..., 100 %
 
@@ -902,7 +903,7 @@ def case_dir(cache: Path, split: str, nviews: int, window: int) -> Path:
     return cache / "hololens-000" / split / (f"v{nviews}" + (f"-w{window}" if window > 0 else ""))
 
 
-#: extra ``idnrefine mvs`` arguments of case (c) (and so of (f), which reuses its prediction)
+#: extra ``idnrefine mvs`` arguments of case (c) (and of (f), which runs the same command with the plane sweep)
 MVS_EXTRA: list[str] = []
 
 
@@ -917,7 +918,7 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--split", choices=("check", "tuning"), default="check")
     ap.add_argument("--cases", default="a,b,c,d,f",
                     help="comma-separated: a stereo, b sparse, c mvs, d speckled, f network-style (MVSNet "
-                    "layout; reuses c's prediction); e: the TUM frame (extra)")
+                    "layout; case (c)'s command with the plane sweep); e: the TUM frame (extra)")
     ap.add_argument("--views", type=int, default=12, help="reference views per split")
     ap.add_argument("--cache", default=str(CACHE))
     ap.add_argument("--json", default=None, help="write every number here")
@@ -1333,12 +1334,20 @@ def score_network_view(seq: Recording, name: str, scene, refined, previews: Path
     return rows
 
 
+#: the predictor whose maps stand in for a network's output in case (f): pinned, so that (f)'s input does
+#: not move with ``idnrefine mvs``'s default. The network preset was tuned on the plane sweep's maps;
+#: on PatchMatch's (the default since 2026-12-21, 9x9 window) it gave tuning 0.058 / 0.962 against the
+#: probability filter's 0.070 / 0.932, check 0.134 / 0.864 against 0.117 / 0.861 (benchmarks/README.md)
+NETWORK_STAND_IN = "planesweep"
+
+
 def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuild: bool) -> dict:
-    """(f): case (c)'s prediction (run or reused) in the MVSNet layout, ``idnrefine refine`` on it, scored."""
+    """(f): ``idnrefine mvs``'s prediction with :data:`NETWORK_STAND_IN` (case (c)'s command otherwise) in
+    the MVSNet layout, ``idnrefine refine`` on it, scored."""
     from idnrefine.io.mvsnet import read_mvsnet
 
-    c_out = base / "c" / "out"
-    cached_run(c_out, mvs_args(ws_b, c_out, refs), refs, rebuild)
+    c_out = base / "f" / "mvs"
+    cached_run(c_out, [*mvs_args(ws_b, c_out, refs), "--predictor", NETWORK_STAND_IN], refs, rebuild)
     folder = base / "f"
     ws, out = folder / "workspace", folder / "out"
     if rebuild or not (ws / "build.json").is_file():

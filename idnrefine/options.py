@@ -357,8 +357,8 @@ class MvsOptions:
             torch: CPU or CUDA; half PatchMatch's time) or ``network`` (needs ``weights`` or a
             shipped checkpoint). PatchMatch is the default since it measured better after the
             solver on the tuning frames of both benchmarks (docs/mvs.md): a posed folder 0.058 /
-            0.955 against 0.067 / 0.936 Abs Rel / delta1, a COLMAP workspace 0.060 / 0.953
-            against 0.068 / 0.934; at 1.9-2.1x the sweep's time (8.9-9.5 s per 640x480 view).
+            0.957 against 0.067 / 0.936 Abs Rel / delta1, a COLMAP workspace 0.060 / 0.954
+            against 0.068 / 0.934; 5.2-6.4 s per 640x480 view (1.4-1.7x the sweep's time).
         weights: a network checkpoint (implies ``network``).
         matching_views: source images each target is matched against.
         depth_range: ``(near, far)`` to sweep; None: per view, triangulated from the poses (or,

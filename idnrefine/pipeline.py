@@ -411,8 +411,14 @@ def view_fingerprint(view: View, src: RunInput) -> str:
     return file_fingerprint(*paths) + f":{view.meta.get('input')}"
 
 
-def _identity(src: RunInput, o: RunOptions, m: MvsOptions | None, consistency: ConsistencyOptions) -> dict:
-    """What a resumed run must share with the run that wrote the workspace (the manifest's core)."""
+def _identity(
+    src: RunInput, o: RunOptions, m: MvsOptions | None, consistency: ConsistencyOptions, predictor: str | None = None
+) -> dict:
+    """What a resumed run must share with the run that wrote the workspace (the manifest's core).
+
+    ``predictor``: the name of the predictor ``mvs`` runs. ``auto`` resolves by version and device
+    (the plane sweep before PatchMatch became the default, and on CUDA), so the resolved name is
+    part of the identity: a resume must not mix one predictor's cached maps with another's."""
     from idnrefine.io.workspace import file_fingerprint
 
     shaping: dict[str, Any] = {
@@ -426,6 +432,7 @@ def _identity(src: RunInput, o: RunOptions, m: MvsOptions | None, consistency: C
     if m is not None:
         mv = as_dict(m)
         mv["weights"] = None if m.weights is None else file_fingerprint(m.weights)
+        mv["resolved"] = predictor
         shaping["mvs"] = mv
     return {
         "input": {"path": str(Path(src.path).resolve()), "fingerprint": input_fingerprint(src)},
@@ -567,7 +574,7 @@ def run_views(
             )
         targets = [n for n in targets if n not in unusable]
 
-    identity = _identity(src, o, m, consistency)
+    identity = _identity(src, o, m, consistency, getattr(predictor_obj, "name", None) if is_mvs else None)
     manifest = check_output(out, ws, identity, o.overwrite)
     fingerprints = {n: view_fingerprint(scene.view(n), src) for n in targets}
     ow = OutputWorkspace(out, overwrite=o.overwrite)

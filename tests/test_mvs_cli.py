@@ -83,6 +83,15 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     # other options into the same output: refused, naming what differs
     r = CliRunner().invoke(main, ["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "3"])
     assert r.exit_code == 2 and "matching_views" in r.stderr and "--overwrite" in r.stderr
+    # the same options, but what `auto` resolved to differs (an output of a version whose default was
+    # the plane sweep): refused too, not resumed on the other predictor's cached maps
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["options"]["mvs"]["resolved"] == "patchmatch"
+    manifest["options"]["mvs"]["resolved"] = "planesweep"
+    (out / "manifest.json").write_text(json.dumps(manifest))
+    r = CliRunner().invoke(main, ["mvs", str(synthetic_folder), "-o", str(out), "--matching-views", "2",
+                                  "--device", "cpu", "--iterations", "3"])
+    assert r.exit_code == 2 and "mvs.resolved" in r.stderr and "--overwrite" in r.stderr, r.stderr
 
 
 @pytest.mark.slow

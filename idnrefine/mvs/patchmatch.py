@@ -91,8 +91,11 @@ class PatchMatchConfig:
             half size, 1 at full size: the 12 tuning frames of the bar, Abs Rel / δ1 after the
             solver, 0.058 / 0.955 against 0.059 / 0.952 with 2 at full size, ~1.4x faster;
             3 + 1: 0.061 / 0.953.
-        window: half-width of the matching window in pixels (ACMH: 5, i.e. 11x11).
-        step: sampling step inside the window (ACMH: 2; 36 samples at window 5).
+        window: half-width of the matching window in pixels (ACMH: 5, i.e. 11x11; 4 here, 9x9).
+            12 tuning frames of the bar, Abs Rel / δ1 after the solver and median s/view at
+            540x360: 5: 0.058 / 0.955, 6.1 s; **4: 0.058 / 0.957, 3.8 s**; 3: 0.065 / 0.947, 3.2 s;
+            6 with step 3 (25 samples, as 4): 0.067 / 0.952, 3.7 s.
+        step: sampling step inside the window (ACMH: 2; 25 samples at window 4).
         sigma_spatial, sigma_color: bilateral weights' spatial (px) and intensity (0-255) scales
             (ACMH: 5, 3; 10 here: the HoloLens' soft, noisy images need the wider support,
             2 tuning frames 0.102 -> 0.058 and 0.090 -> 0.055 initial Abs Rel; 6+3 iterations
@@ -128,7 +131,7 @@ class PatchMatchConfig:
     stages: Sequence[PatchMatchStage] = field(
         default_factory=lambda: (PatchMatchStage(0.5, 4), PatchMatchStage(1.0, 1))
     )
-    window: int = 5
+    window: int = 4
     step: int = 2
     sigma_spatial: float = 5.0
     sigma_color: float = 10.0
