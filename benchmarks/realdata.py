@@ -1346,12 +1346,12 @@ def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuil
     the MVSNet layout, ``idnrefine refine`` on it, scored."""
     from idnrefine.io.mvsnet import read_mvsnet
 
-    c_out = base / "f" / "mvs"
-    cached_run(c_out, [*mvs_args(ws_b, c_out, refs), "--predictor", NETWORK_STAND_IN], refs, rebuild)
     folder = base / "f"
+    mvs_out = folder / "mvs"
+    cached_run(mvs_out, [*mvs_args(ws_b, mvs_out, refs), "--predictor", NETWORK_STAND_IN], refs, rebuild)
     ws, out = folder / "workspace", folder / "out"
     if rebuild or not (ws / "build.json").is_file():
-        build_network(seq, c_out, refs, ws)
+        build_network(seq, mvs_out, refs, ws)
     targets = [f"{net_id(n):08d}" for n in refs]
     run = cached_run(out, ["refine", str(ws), "-o", str(out), "--device", "cpu", *target_flags(targets)], refs,
                      rebuild)

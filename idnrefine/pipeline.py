@@ -545,11 +545,14 @@ def run_views(
         raise IdnError("multi-view stereo needs at least two posed images", ws)
     targets = [v.name for v in select_targets(scene, o.images, o.every)]
     predictor_obj = predictor
-    if is_mvs and predictor is None:
-        from idnrefine.mvs.predictor import load_predictor
+    resolved = None  # the predictor mvs runs, by name (its identity below, and the summary's)
+    if is_mvs:
+        from idnrefine.mvs.predictor import load_predictor, predictor_name
 
         assert m is not None
-        predictor_obj = load_predictor(m, device=dev)  # a bad checkpoint fails before anything is written
+        if predictor is None:
+            predictor_obj = load_predictor(m, device=dev)  # a bad checkpoint fails before anything is written
+        resolved = getattr(predictor_obj, "name", None) or predictor_name(m, dev)
     network = scene.meta.get("layout") in ("mvsnet", "openmvs")
     consistency = o.consistency or (
         MVS_CONSISTENCY if is_mvs else NETWORK_CONSISTENCY if network else COLMAP_CONSISTENCY
@@ -574,7 +577,7 @@ def run_views(
             )
         targets = [n for n in targets if n not in unusable]
 
-    identity = _identity(src, o, m, consistency, getattr(predictor_obj, "name", None) if is_mvs else None)
+    identity = _identity(src, o, m, consistency, resolved)
     manifest = check_output(out, ws, identity, o.overwrite)
     fingerprints = {n: view_fingerprint(scene.view(n), src) for n in targets}
     ow = OutputWorkspace(out, overwrite=o.overwrite)
@@ -699,9 +702,7 @@ def _run_locked(
             got = ow.load_prediction(n)
             if got is not None:
                 predictions[n] = got
-        from idnrefine.mvs.predictor import predictor_name as _pname
-
-        predictor_name = getattr(predictor, "name", None) or _pname(m, dev)
+        predictor_name = manifest["options"]["mvs"]["resolved"]  # run_views resolved it for the identity
 
     # the PNG scale: the workspace's own on resume, else from this run's (plausible) input depths
     depth_scale = None if o.overwrite else ow.read_depth_scale()

@@ -31,14 +31,15 @@ def _gray(img: np.ndarray) -> np.ndarray:
     return img.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
 
 
-def _run(view, sources, cfg=QUICK, noise_source: bool = False):
+def _run(view, sources, cfg=QUICK, noise_source: bool = False, near_divisor: float = 1.5):
+    """PatchMatch of ``view`` against ``sources`` over [nearest depth / near_divisor, farthest x 1.5]."""
     g = view.gt_depth[view.gt_depth > 0]
     srcs = np.stack([_gray(s.image) for s in sources])
     if noise_source:  # a source that sees something else entirely (an occluder in front of it)
         srcs[0] = np.random.default_rng(1).uniform(0, 255, srcs[0].shape)
     T = np.stack([s.cam_from_world @ np.linalg.inv(view.cam_from_world) for s in sources])
     Ks = np.stack([s.K for s in sources])
-    return patch_match(_gray(view.image), srcs, view.K, Ks, T, float(g.min() / 1.5), float(g.max() * 1.5), cfg)
+    return patch_match(_gray(view.image), srcs, view.K, Ks, T, float(g.min() / near_divisor), float(g.max() * 1.5), cfg)
 
 
 def test_checkerboard_regions_read_only_the_other_colour():
@@ -149,12 +150,8 @@ def test_a_near_end_close_to_the_camera_does_not_cut_the_far_depths(room):
     end's inverse depth: here no pixel was left confident (measured 0 %), as a hololens check view
     with a triangulated near end of 0.09 m came out untrusted everywhere."""
     t = room.views[1]
-    sources = [room.views[0], room.views[2], room.views[3]]
     g = t.gt_depth[t.gt_depth > 0]
-    srcs = np.stack([_gray(s.image) for s in sources])
-    T = np.stack([s.cam_from_world @ np.linalg.inv(t.cam_from_world) for s in sources])
-    Ks = np.stack([s.K for s in sources])
-    r = patch_match(_gray(t.image), srcs, t.K, Ks, T, float(g.min() / 20), float(g.max() * 1.5), QUICK)
+    r = _run(t, [room.views[0], room.views[2], room.views[3]], near_divisor=20)
     m = (r.confidence > 0.5) & (t.gt_depth > 0)
     far = t.gt_depth > np.percentile(g, 75)
     assert m.mean() > 0.5, m.mean()

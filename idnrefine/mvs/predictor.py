@@ -61,23 +61,21 @@ def load_predictor(
     elif not isinstance(options, MvsOptions):
         spec = str(options)
         options = MvsOptions(predictor=spec) if spec in ("planesweep", "patchmatch") else MvsOptions(weights=spec)
-    if options.predictor == "planesweep":
+    name, weights = _resolve(options, device)
+    if name == PlaneSweepPredictor.name:
         return PlaneSweepPredictor()
-    weights = network_weights(options)
-    if weights is None and options.predictor == "auto" and torch.device(device).type == "cuda":
-        return PlaneSweepPredictor()  # PatchMatch has no CUDA path; the sweep's torch code has
-    if weights is None:  # patchmatch, or auto without a shipped network
+    if name == "patchmatch":
         from idnrefine.mvs.patchmatch import PatchMatchPredictor  # numba kernels: loaded only when used
 
         return PatchMatchPredictor()
     from idnrefine.mvs.network import NetworkPredictor
 
+    assert weights is not None  # _resolve names the network only with a checkpoint
     return NetworkPredictor.from_checkpoint(weights, device=device, num_planes=num_planes)
 
 
 def network_weights(options: MvsOptions) -> str | Path | None:
-    """The checkpoint ``options`` select, or None for the plane sweep and PatchMatch (the one rule
-    of :func:`load_predictor` and :func:`predictor_name`)."""
+    """The checkpoint ``options`` select, or None for the plane sweep and PatchMatch."""
     if options.predictor in ("planesweep", "patchmatch"):
         return None
     if options.weights is not None:
@@ -90,14 +88,22 @@ def network_weights(options: MvsOptions) -> str | Path | None:
     return weights
 
 
+def _resolve(options: MvsOptions, device: str | torch.device) -> tuple[str, str | Path | None]:
+    """The one rule of :func:`load_predictor` and :func:`predictor_name`: the predictor's name and,
+    for the network, its checkpoint (IdnError for ``network`` without one)."""
+    if options.predictor == "planesweep":
+        return PlaneSweepPredictor.name, None
+    weights = network_weights(options)
+    if weights is not None:
+        return "network", weights
+    if options.predictor == "auto" and torch.device(device).type == "cuda":
+        return PlaneSweepPredictor.name, None  # PatchMatch has no CUDA path; the sweep's torch code has
+    return "patchmatch", None
+
+
 def predictor_name(options: MvsOptions, device: str | torch.device = "cpu") -> str:
     """The name of the predictor :func:`load_predictor` would return, without loading it."""
-    if options.predictor == "planesweep":
-        return PlaneSweepPredictor.name
     try:
-        if network_weights(options) is not None:
-            return "network"
-        cuda = options.predictor == "auto" and torch.device(device).type == "cuda"
-        return PlaneSweepPredictor.name if cuda else "patchmatch"
+        return _resolve(options, device)[0]
     except IdnError:  # --predictor network without a checkpoint: named as asked
         return "network"

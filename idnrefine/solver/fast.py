@@ -155,6 +155,25 @@ def _ray_step(kinv, dx, dy, step):
     return step[0], step[1], step[2]
 
 
+def _plane_test(nx, ny, nz, rx, ry, rz, sx, sy, sz, lim, d_j, r_min, r_max, minus_one, zero):
+    """Whether neighbour ``j``'s plane (normal ``n``, ray ``r_i + s``) reaches pixel ``i`` (ray ``r``)
+    in front of it with a plausible depth ratio, and the ratio's numerator and denominator.
+
+    ``r_min < pnum / pd < r_max`` is tested without dividing (``pd < 0`` flips the tests): the
+    D-step's divisions were its cost (3 -> 1 per neighbour: 1.1-1.25x, measured). NaN and inf fail
+    these tests as they failed the ratio's (the reference's isfinite); bitwise ``&`` (no short
+    circuit) keeps the caller's loop free of branches. ``minus_one``, ``zero``: constants in the
+    maps' dtype (a Python float would promote a float32 loop to float64).
+    Returns:
+        ``pnum, pd, ok`` (``pd`` is -1 where the plane is not in front).
+    """
+    pden = nx * rx + ny * ry + nz * rz
+    pnum = nx * (rx + sx) + ny * (ry + sy) + nz * (rz + sz)
+    front = pden < lim
+    pd = pden if front else minus_one
+    return pnum, pd, front & (pnum < r_min * pd) & (pnum > r_max * pd) & (d_j > zero)
+
+
 def _d_kernel(
     depth,
     normal,
@@ -267,18 +286,9 @@ def _d_kernel(
             for i in range(x1 - x0):
                 a = A[i]
                 d_j = DJ[i]
-                nx = NX[i]
-                ny = NY[i]
-                nz = NZ[i]
-                pden = nx * RX[i] + ny * RY[i] + nz * RZ[i]
-                pnum = nx * (RX[i] + sx) + ny * (RY[i] + sy) + nz * (RZ[i] + sz)
-                front = pden < LIM[i]
-                pd = pden if front else minus_one
-                # r_min < pnum / pd < r_max without dividing (pd < 0 flips the tests): the loop's
-                # divisions were its cost (3 -> 1 per neighbour: 1.1-1.25x, measured). NaN and inf
-                # fail these tests as they failed the ratio's (the reference's isfinite); bitwise &
-                # (no short circuit) keeps the loop free of branches
-                ok = front & (pnum < r_min * pd) & (pnum > r_max * pd) & (d_j > zero)
+                pnum, pd, ok = _plane_test(
+                    NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
+                )
                 c_nj = CN[i]
                 # blend: weight c_d w (not c_d c_n w), slope scaled by c_n (steps.d_step); the
                 # blended ratio eff = ratio - b (ratio - 1), b = bl (1 - s_j), times pd:
@@ -302,15 +312,10 @@ def _d_kernel(
                 for i in range(x1 - x0):
                     a = A[i]
                     d_j = DJ[i]
-                    nx = NX[i]
-                    ny = NY[i]
-                    nz = NZ[i]
-                    pden = nx * RX[i] + ny * RY[i] + nz * RZ[i]
-                    pnum = nx * (RX[i] + sx) + ny * (RY[i] + sy) + nz * (RZ[i] + sz)
-                    front = pden < LIM[i]
-                    pd = pden if front else minus_one
+                    ok = _plane_test(
+                        NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
+                    )[2]
                     has_j = d_j > zero
-                    ok = front & (pnum < r_min * pd) & (pnum > r_max * pd) & has_j
                     c_nj = CN[i]
                     fb = CD[i] * (c_nj + bl * (one - c_nj)) * a if (has_j & (ok ^ True)) else zero
                     if inverse:
@@ -757,6 +762,7 @@ if HAVE_NUMBA:
     _slopes = njit(cache=True, inline="always", error_model="numpy")(_slopes)
     _span = njit(cache=True, inline="always", error_model="numpy")(_span)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
+    _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
     _affinity_nb = jit_kernel(_affinity_kernel)
     _d_nb = jit_kernel(_d_kernel)
     _n_nb = jit_kernel(_n_kernel)
