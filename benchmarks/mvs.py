@@ -10,7 +10,8 @@ chosen on; ``--frames 16`` there is the tuning set of docs/mvs.md).
     python benchmarks/mvs.py [--data ../shared/data/hololens-000] [--frames 15] [--sources 3]
                              [--weights PATH] [--threads 2] [--split held-back|tuning]
                              [--names 13,181,...] [--consistency-views 3] [--cut 0.4] [--tau 0.05]
-                             [--near-margin 2] [--far-margin 1.25] [--range-percentile 2] [--coarse-planes 64]
+                             [--near-margin 2] [--far-margin 1.25] [--range-percentile 2] [--range-verify-px 2]
+                             [--range-views 2] [--coarse-planes 64]
                              [--predictors planesweep,patchmatch] [--pm-sources N] [--pm key=value,...] [--bar]
 
 The last switches reproduce the experiments of docs/mvs.md (defaults: the shipped settings).
@@ -125,11 +126,16 @@ def main() -> None:
     ap.add_argument("--near-margin", type=float, default=depth_range.NEAR_MARGIN)
     ap.add_argument("--far-margin", type=float, default=depth_range.FAR_MARGIN)
     ap.add_argument("--range-percentile", type=float, default=depth_range.RANGE_PERCENTILE)
+    ap.add_argument("--range-verify-px", type=float, default=depth_range.VERIFY_PX,
+                    help="reprojection bound of the range's third-view check (0: every pair's points)")
+    ap.add_argument("--range-views", type=int, default=depth_range.RANGE_VIEWS,
+                    help="views the range is triangulated from")
     ap.add_argument("--coarse-planes", type=int, default=None, help="planes of the plane sweep's first stage")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     depth_range.NEAR_MARGIN, depth_range.FAR_MARGIN = args.near_margin, args.far_margin
     depth_range.RANGE_PERCENTILE = args.range_percentile
+    depth_range.VERIFY_PX, depth_range.RANGE_VIEWS = args.range_verify_px, args.range_views
 
     full = read_posed(args.data)
     idx = (held_back if args.split == "held-back" else tuning)(len(full.views))

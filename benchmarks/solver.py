@@ -5,6 +5,7 @@ Usage::
     python benchmarks/solver.py [--device cpu|cuda] [--sizes 640x480,2048x2048] [--impls fast,stacked,torch]
     python benchmarks/solver.py --large [--large-size 6000x4000] [--max-memory 4e9]
     python benchmarks/solver.py --whole [--whole-cases 640x480:dense,2048x2048:dense,2048x2048:sparse] [--repeat 3]
+    python benchmarks/solver.py --weights [--sizes 2048x2048]
 
 Each (size, implementation) runs in its own process so that peak memory (max RSS minus the
 process's RSS once inputs exist and the kernels are loaded, on CPU; the CUDA allocator's peak on
@@ -25,6 +26,8 @@ stage's start and its VmHWM peak, reset per stage through ``/proc/self/clear_ref
 process's baseline (inputs built, numba warmed on a 64x64 solve); a fresh process per case, best of
 ``--repeat`` fresh processes for time; timings as a ratio to the copy floor of the output maps
 measured in the same process. Plus the first call in a fresh process (cache warm, no warm-up).
+``--weights`` times a numba level (5 iterations, ``RUN_SOLVER``'s rules) with bfloat16 against float32
+affinity weights (``fast.BF16_AFFINITY``), alternating in one process, and states the pair ratios.
 ``--large`` solves one 24-megapixel view with ``solver.tiling.solve_tiled`` under a memory cap.
 """
 
@@ -367,16 +370,20 @@ def bandwidth_gbs() -> float:
     return 2 * nbytes / _copy_floor_s(nbytes, repeats=5) / 1e9
 
 
-def bytes_per_iteration(h: int, w: int, n_offsets: int = 4, itemsize: int = 4) -> int:
+def bytes_per_iteration(h: int, w: int, n_offsets: int = 4, itemsize: int = 4, aff_itemsize: int | None = None) -> int:
     """Minimum traffic of one fused iteration (anchor "current"): each step reads its input maps
     and the compact affinity (2 per offset) once and writes its outputs once.
 
     D-step: reads depth, normal (3), conf_d, conf_n + affinity, writes depth, conf_d.
     N-step: reads depth, conf_d, normal (3), conf_n + affinity, writes normal (3), conf_n.
+    The affinity's weights are bfloat16 (2 bytes) where ``fast.BF16_AFFINITY`` keeps them so.
     """
-    aff = 2 * n_offsets
-    maps = (6 + aff + 2) + (6 + aff + 4)
-    return maps * h * w * itemsize
+    if aff_itemsize is None:
+        from idnrefine.solver import fast
+
+        aff_itemsize = 2 if (fast.BF16_AFFINITY and itemsize == 4) else itemsize
+    maps = (6 + 2) + (6 + 4)
+    return (maps * itemsize + 2 * (2 * n_offsets) * aff_itemsize) * h * w
 
 
 def _run_child(args: list[str]) -> dict:
@@ -384,6 +391,43 @@ def _run_child(args: list[str]) -> dict:
     if out.returncode != 0:
         raise RuntimeError(f"child {args} failed:\n{out.stderr[-3000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def weights_ratio(h: int, w: int, pairs: int = 6, iterations: int = 5) -> None:
+    """A level's time per iteration with bfloat16 and with float32 weights, alternated in one process."""
+    import numpy as np
+    import torch
+
+    from idnrefine.demo.planes import four_planes
+    from idnrefine.solver import fast
+
+    image, K, depth, normal, _ = four_planes(max(h, w), f=float(max(h, w)))
+    image, depth, normal = image[:h, :w], depth[:h, :w], normal[:h, :w]
+    rng = np.random.default_rng(0)
+    d = torch.from_numpy((depth * (1 + 0.01 * rng.normal(size=depth.shape))).astype(np.float32))[None, None]
+    n = torch.from_numpy(normal.astype(np.float32)).permute(2, 0, 1)[None].contiguous()
+    cd, cn = torch.full_like(d, 0.8), torch.full_like(d, 0.5)
+    img = torch.from_numpy(image.astype(np.float32)).permute(2, 0, 1)[None].contiguous()
+    Kt = torch.from_numpy(K.astype(np.float32))[None]
+    offs = (1, 3, 5, 10)
+    built, affs = {}, {}
+    for bf in (True, False, True, False):  # the second of each is timed (the first compiles)
+        t0 = time.perf_counter()
+        affs[bf] = fast.CompactAffinity([fast.compact_affinity(img[0].numpy(), offs, 5.0, 50.0, bf16=bf)], offs)
+        built[bf] = time.perf_counter() - t0
+    kw = dict(iterations=iterations, offsets=offs, alpha=1.0, sigma_spatial=5.0, sigma_color=50.0, anchor="initial",
+              decay=0.9, propagation="blend", mean="inverse")
+    t: dict[bool, list[float]] = {True: [], False: []}
+    for r in range(pairs + 1):
+        for bf in (True, False) if r % 2 == 0 else (False, True):
+            t0 = time.perf_counter()
+            fast.solve_level_numba(d, n, cd, cn, img, Kt, affinity=affs[bf], **kw)
+            t[bf].append((time.perf_counter() - t0) / iterations * 1e3)
+    a, b = np.array(t[True][1:]), np.array(t[False][1:])  # the first pair warms up
+    mb = {bf: affs[bf].maps[0].nbytes / 2**20 for bf in affs}
+    print(f"| {w}x{h} | bfloat16 | {np.median(a):.1f} | {mb[True]:.0f} | {built[True]:.3f} | "
+          f"{' '.join(f'{x:.3f}' for x in a / b)} (median {np.median(a / b):.3f}) |")
+    print(f"| {w}x{h} | float32 | {np.median(b):.1f} | {mb[False]:.0f} | {built[False]:.3f} | |")
 
 
 def main() -> None:
@@ -401,6 +445,7 @@ def main() -> None:
     ap.add_argument("--whole", action="store_true", help="only the whole default solve, per stage (issue 16)")
     ap.add_argument("--whole-cases", default="640x480:dense,2048x2048:dense,2048x2048:sparse")
     ap.add_argument("--repeat", type=int, default=3, help="fresh processes per --whole case (best time)")
+    ap.add_argument("--weights", action="store_true", help="only bfloat16 vs float32 affinity weights, per --sizes")
     ap.add_argument("--child-whole", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-first", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--kind", default="dense", help=argparse.SUPPRESS)
@@ -424,6 +469,13 @@ def main() -> None:
         return
     if args.whole:
         whole_report(args.whole_cases.split(","), args.repeat)
+        return
+    if args.weights:
+        print("| size | weights | ms / iteration (median) | affinity MB | affinity built s | time ratio bf16 / f32 per pair |")
+        print("|---|---|---|---|---|---|")
+        for size in args.sizes.split(","):
+            w, h = map(int, size.split("x"))
+            weights_ratio(h, w)
         return
     if args.large:
         r = _run_child(["--child-large", args.large_size, "--max-memory", str(args.max_memory)])

@@ -75,12 +75,43 @@ def _close(ref, out, depth_rtol, normal_atol, conf_atol):
 @pytest.mark.parametrize("anchor", ["current", "initial"])
 @pytest.mark.parametrize("propagation,mean", [("plane", "depth"), ("blend", "depth"), ("blend", "inverse")])
 def test_level_float32_matches_torch(scene, anchor, propagation, mean):
+    """float32 kernels keep the affinity as bfloat16 (``fast.BF16_AFFINITY``): the reference gets
+    the same weights, rounded to bfloat16."""
     d, n, cd, cn, image, K = _batch([SCENES[scene]()], torch.float32)
     kw = dict(LEVEL, iterations=4, anchor=anchor, propagation=propagation, mean=mean)
-    ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
+    aff = bilateral_affinity(image, LEVEL["offsets"], 5.0, 50.0).to(torch.bfloat16).float()
+    ref = _solve_level(d, n, cd, cn, image, K, backend="torch", affinity=aff, **kw)
     out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
     _close(ref, out, 1e-4, 1e-4, 1e-4)
     assert (out[0] != d).any()  # it did something
+
+
+@pytest.mark.parametrize("scene", list(SCENES))
+def test_bf16_affinity_changes_a_level_by_less_than_its_rounding(scene, monkeypatch):
+    """The departure bfloat16 weights make (relative error <= 2^-9 per weight), against float32
+    weights, after 4 iterations on noisy input: depth within 0.1 % (median 1e-5), normals within
+    1e-2 (0.6°; 99 % of pixels within 2e-3) and confidences within 3e-3. Measured: depth
+    <= 3.2e-4, normals <= 6.7e-3 (p99 <= 8.8e-4), confidences <= 1.8e-3."""
+    d, n, cd, cn, image, K = _batch([SCENES[scene]()], torch.float32)
+    kw = dict(LEVEL, iterations=4, anchor="initial", propagation="blend", mean="inverse")
+    packed = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
+    monkeypatch.setattr(fast, "BF16_AFFINITY", False)
+    full = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
+    _close(full, packed, 1e-3, 1e-2, 3e-3)
+    assert float((packed[1] - full[1]).abs().amax(1).flatten().quantile(0.99)) < 2e-3
+    rel = (packed[0] - full[0]).abs() / full[0].clamp(min=1e-12)
+    assert float(rel.median()) < 1e-5 and (rel > 0).any()  # rounded, and only just
+
+
+def test_bf16_affinity_is_the_float_one_rounded_to_nearest():
+    image = 255 * torch.rand(3, 23, 31, generator=torch.Generator().manual_seed(1))
+    offsets = (1, 3, 5, 10)
+    f32 = fast.compact_affinity(image.numpy(), offsets, 5.0, 50.0, bf16=False)
+    b16 = fast.compact_affinity(image.numpy(), offsets, 5.0, 50.0)
+    assert f32.dtype == np.float32 and b16.dtype == np.uint16 and fast.BF16_AFFINITY
+    want = torch.from_numpy(f32).to(torch.bfloat16).float().numpy()
+    assert np.array_equal(fast.widen_affinity(b16), want)
+    assert fast.compact_affinity(image.double().numpy(), offsets, 5.0, 50.0, dtype=np.float64).dtype == np.float64
 
 
 def test_level_float64_batch_general_K_is_exact():
@@ -124,13 +155,14 @@ def test_compact_affinity_is_the_symmetric_half():
                 assert abs(full[k, y, x] - want) < 1e-14, (k, y, x)
 
 
-def test_normals_from_depth_kernel_matches_geometry():
-    """The kernel's fit mode is ``geometry.normals_from_depth`` with the bilateral affinity:
+def test_normals_from_depth_kernel_matches_geometry(monkeypatch):
+    """float32 weights (the bfloat16 departure: ``test_bf16_affinity_*``). The kernel's fit mode is ``geometry.normals_from_depth`` with the bilateral affinity:
     general K, holes, and valid pixels of weight 0 (their own weight must not matter). Exact in
     float64. In float32 a few ill-conditioned fits (borders, the step) flip in both
     implementations, so there the kernel must be no further from float64 than torch's float32."""
     from idnrefine.geometry import normals_from_depth
 
+    monkeypatch.setattr(fast, "BF16_AFFINITY", False)
     image, K, depth, _, _, _ = _realish(3)
     w = np.random.default_rng(3).uniform(0, 1, depth.shape) * (depth > 0)
     w[::7, ::5] = 0.0
@@ -198,10 +230,12 @@ def test_downsample_kernel_matches_pyramid(dtype, tol):
 
 @pytest.mark.parametrize("anchor,propagation,mean", [("current", "plane", "depth"), ("initial", "plane", "depth"),
                                                     ("initial", "blend", "depth"), ("initial", "blend", "inverse")])
-def test_full_pyramid_solve_matches_torch(anchor, propagation, mean):
-    """Through ``solve()`` (pyramid, estimated normals) on sparse input. In float32 the torch path
+def test_full_pyramid_solve_matches_torch(anchor, propagation, mean, monkeypatch):
+    """Through ``solve()`` (pyramid, estimated normals) on sparse input, float32 weights (the
+    bfloat16 departure: ``test_bf16_affinity_*``). In float32 the torch path
     itself is ~1e-4 from float64 here (the 2x2 fits of sparse pyramids are ill-conditioned), so the
     float32 fast path is checked against float64 torch, and float64 against float64."""
+    monkeypatch.setattr(fast, "BF16_AFFINITY", False)
     image, K, depth, _, _ = four_planes(128, f=128.0, seed=0)
     keep = np.random.default_rng(0).random(depth.shape) < 0.01
     sparse = np.where(keep, depth, 0.0)
@@ -218,7 +252,8 @@ def test_full_pyramid_solve_matches_torch(anchor, propagation, mean):
     np.testing.assert_allclose(f32.confidence, ref.confidence, atol=1e-4)
 
 
-def test_full_solve_noisy_planes_float32_matches_torch_float32():
+def test_full_solve_noisy_planes_float32_matches_torch_float32(monkeypatch):
+    monkeypatch.setattr(fast, "BF16_AFFINITY", False)  # float32 weights, as torch's
     image, K, d, n, conf, _ = _noisy_planes(96, p=0.9)
     kw = dict(iterations=5)
     ref = solve(d.astype(np.float32), n.astype(np.float32), image, K, conf.astype(np.float32), backend="torch", **kw)

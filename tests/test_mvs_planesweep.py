@@ -129,3 +129,37 @@ def test_selector_prefers_a_useful_baseline(room):
     s = pair_scores(t, cands + [t], (2.0, 3.0, 5.0))
     assert s.argmax() == 1 and s[-1] == 0
     assert select_sources(t, cands, (2.0, 3.0, 5.0), num=1) == ["c1"]
+
+
+def test_a_point_that_a_third_view_does_not_confirm_leaves_the_range(room):
+    """``verified_depths``: exact points seen by two sources are kept, a mis-match (the right
+    target pixel, a wrong depth along its ray: one pair's epipolar error) is not, and nor is a
+    point only one source saw."""
+    from idnrefine.geometry import world_to_camera
+    from idnrefine.mvs.depth_range import _relative, triangulate_tracks, verified_depths
+
+    t, s1, s2 = room.views[1], room.views[0], room.views[2]
+    rng = np.random.default_rng(0)
+    h, w = t.gt_depth.shape
+    v, u = rng.integers(10, h - 10, 40), rng.integers(10, w - 10, 40)
+    z = t.gt_depth[v, u]
+    X = (np.linalg.inv(t.K) @ np.stack([u + 0.5, v + 0.5, np.ones_like(u, dtype=float)])) * z  # target camera
+
+    def seen(src, X):
+        q = src.K @ world_to_camera(X.T, _relative(t, src)).T
+        return q[:2] / q[2:]
+
+    wrong = X.copy()
+    wrong[:, :5] *= 0.2  # 5 mis-matches in s1, triangulated near the camera
+    idx = np.arange(40)
+    pairs = [(s1, idx, wrong, seen(s1, wrong)), (s2, idx[:35], X[:, :35], seen(s2, X[:, :35]))]
+    got = np.sort(verified_depths(t, pairs, 2.0))
+    # out: the 5 near points, and s2's 5 whose match in s1 was wrong; 35-39 only s1 saw
+    want = np.sort(np.concatenate([z[5:35], z[5:35]]))
+    assert np.allclose(got, want)
+    assert np.allclose(np.sort(verified_depths(t, pairs, 1e6)), np.sort(np.concatenate([wrong[2, :35], z[:35]])))
+    # on the room's real SIFT matches: verified points exist and lie on the scene
+    z_all, z_ok = triangulate_tracks(t, [s1, s2])
+    g = t.gt_depth[t.gt_depth > 0]
+    assert z_ok.size >= 30 and z_ok.size <= z_all.size
+    assert g.min() * 0.95 < np.percentile(z_ok, 2) and np.percentile(z_ok, 98) < g.max() * 1.05

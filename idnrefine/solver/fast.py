@@ -22,21 +22,24 @@ the normalised 2x2 solve with ``orient_to_camera``, slope clipping, the ``CONF_E
 anchors, general ``K`` (rays ``K^-1 (u, v, 1)``, neighbour ray ``r_i + K^-1 (dx, dy, 0)``) and no
 wrap-around (a neighbour outside the image does not exist). The N-step reads only the new depth
 and depth confidence of the neighbours, so normals and their confidence are updated in place.
-One departure in rounding only: the plane fit forms ``P_j - P_i`` as
+Two departures in rounding only: the plane fit forms ``P_j - P_i`` as
 ``(d_j - d_i) r_j + d_i (r_j - r_i)``, without the cancellation of two nearly equal points that
-costs the float32 reference ~5e-5 relative.
+costs the float32 reference ~5e-5 relative; and float32 levels keep their weights as bfloat16
+(:data:`BF16_AFFINITY`; against float32 weights, 4 iterations on noisy input: depth <= 3e-4
+relative, median 3e-6, normals <= 7e-3, ``tests/test_fast_level.py``).
 
 Measured: see ``benchmarks/README.md`` (``python benchmarks/solver.py``).
 ``error_model="numpy"`` drops numba's zero-division checks: every division here is guarded.
 
 Memory: the affinity is symmetric (``w_ij`` at ``i`` for offset ``(dy, dx)`` equals ``w_ji`` at
 ``j`` for ``(-dy, -dx)``, bit for bit), so :func:`compact_affinity` stores 8 of the 16 maps and the
-kernels read "up" and "left" neighbours' weights at the neighbour. A level then needs the
-8 affinity maps plus 8 state maps (depth x2, conf_d x2, normal x3, conf_n). ``solve`` hands the
+kernels read "up" and "left" neighbours' weights at the neighbour; in float32 as bfloat16, half
+the bytes (each row widened into an L1 buffer before use). A level then needs the 8 affinity maps
+(at 2 bytes a weight) plus 8 state maps (depth x2, conf_d x2, normal x3, conf_n). ``solve`` hands the
 kernels the maps it owns (``own=True``: no copies in, a batch of one shares the kernels' buffers
 out), the upsampling kernel applies ``take_prior`` in place (``merge``), and freed heap pages go
-back to the OS between stages (:func:`release_free_memory`): 260 MB over the inputs for the whole
-default solve at 2048x2048 (``benchmarks/README.md``).
+back to the OS between stages (:func:`release_free_memory`): 196 MB over the inputs for the whole
+default solve at 2048x2048 (260 with float32 weights; ``benchmarks/README.md``).
 """
 
 from __future__ import annotations
@@ -98,6 +101,76 @@ def jit_kernel(fn, *, fastmath: bool = False):
         return njit(parallel=True, fastmath=fastmath, cache=False, error_model="numpy")(fn)
 
 
+# ----------------------------------------------------------------------------- bfloat16 weights
+
+#: float32 levels keep their affinity as bfloat16 (a float32's high 16 bits, round to nearest):
+#: half the memory of the largest buffer of a level (2048x2048: 128 -> 64 MB), exactly float32's
+#: range (the capped weights across edges, ~e^-22, stay nonzero) at 8 significant bits (relative
+#: error <= 2^-9 = 0.2 %: the weight a 1-grey-level change of the guide makes is 4 %). float64
+#: levels keep float64 weights, so the float64 path stays the reference's to rounding.
+BF16_AFFINITY = True
+
+
+def _weight(a):
+    """An affinity weight as a float: ``a`` itself, or a bfloat16 ``a`` (``uint16``) widened."""
+    if isinstance(a, np.uint16):
+        return np.array(np.uint32(a) << np.uint32(16), np.uint32).view(np.float32)[()]
+    return a
+
+
+def _store_weights(dst, vals, bits, tmp):
+    """``dst[:] = vals``; bfloat16 (round to nearest even) where ``dst`` is ``uint16``, via the
+    float32 row ``tmp`` (``bits``: ``tmp`` seen as ``uint32``)."""
+    if dst.dtype == np.uint16:
+        n = dst.shape[0]
+        tmp[:n] = vals[:n]
+        u = bits[:n]
+        dst[:] = ((u + 0x7FFF + ((u >> 16) & 1)) >> 16).astype(np.uint16)
+    else:
+        dst[:] = vals[: dst.shape[0]]
+
+
+if HAVE_NUMBA:
+    from llvmlite import ir as _ir
+    from numba.core import types as _nbt
+    from numba.extending import intrinsic, overload
+
+    @intrinsic
+    def _bits_to_f32(typingctx, u):
+        """The float32 whose bits are the uint32 ``u`` (a bitcast: vectorises, no memory)."""
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.FloatType())
+
+        return _nbt.float32(_nbt.uint32), codegen
+
+    @overload(_weight, inline="always")
+    def _weight_ov(a):
+        if a == _nbt.uint16:
+            return lambda a: _bits_to_f32(np.uint32(a) << np.uint32(16))
+        return lambda a: a
+
+    @overload(_store_weights, inline="always")
+    def _store_weights_ov(dst, vals, bits, tmp):
+        if dst.dtype == _nbt.uint16:
+
+            def narrow(dst, vals, bits, tmp):
+                n = dst.shape[0]
+                for i in range(n):
+                    tmp[i] = vals[i]
+                for i in range(n):
+                    u = bits[i]
+                    dst[i] = np.uint16((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
+            return narrow
+
+        def copy(dst, vals, bits, tmp):
+            for i in range(dst.shape[0]):
+                dst[i] = vals[i]
+
+        return copy
+
+
 # ----------------------------------------------------------------------------- kernels (numba)
 
 
@@ -111,6 +184,9 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
         d2 = np.empty(w)
+        vals = np.empty(w)
+        bits = np.empty(w, np.uint32)
+        tmp = bits.view(np.float32)
         for m in range(offs.shape[0]):
             o = offs[m]
             spatial = -o / sigma_spatial
@@ -128,11 +204,11 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                         for i in range(n):
                             t = np.float64(A[i]) - np.float64(B[i])
                             d2[i] += t * t
-                O = out[ch_out, y]
                 for i in range(n):
-                    O[i] = math.exp(spatial - min(d2[i] / sigma_color, cap))
+                    vals[i] = math.exp(spatial - min(d2[i] / sigma_color, cap))
                 for i in range(n, w):
-                    O[i] = 0.0
+                    vals[i] = 0.0
+                _store_weights(out[ch_out, y], vals, bits, tmp)
 
 
 def _span(k, y, h, w, dys, dxs, ach, aat):
@@ -265,7 +341,7 @@ def _d_kernel(
             # ``x + dx`` is a branch per load that kept LLVM from vectorising (4.7x, measured)
             j0 = x0 + dx
             j1 = x1 + dx
-            A = aff[c, ay, x0 + ao : x1 + ao]
+            A = aff[c, ay, x0 + ao : x1 + ao]  # weights: _weight(A[i]) (bfloat16 or float)
             DJ = depth[yj, j0:j1]
             NX = normal[0, yj, j0:j1]
             NY = normal[1, yj, j0:j1]
@@ -284,7 +360,7 @@ def _d_kernel(
             FV = fb_vouch[x0:x1]
             TO = total[x0:x1]
             for i in range(x1 - x0):
-                a = A[i]
+                a = _weight(A[i])
                 d_j = DJ[i]
                 pnum, pd, ok = _plane_test(
                     NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
@@ -310,7 +386,7 @@ def _d_kernel(
                 # the neighbours that have one. Only rows with such a pixel need it (few, after
                 # the first iterations), so it is a second pass rather than 3 more sums in the first
                 for i in range(x1 - x0):
-                    a = A[i]
+                    a = _weight(A[i])
                     d_j = DJ[i]
                     ok = _plane_test(
                         NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
@@ -421,7 +497,7 @@ def _n_kernel(
             j0 = x0 + dx
             j1 = x1 + dx
             sx, sy, sz = _ray_step(kinv, dx, dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
-            A = aff[c, ay, x0 + ao : x1 + ao]
+            A = aff[c, ay, x0 + ao : x1 + ao]  # weights: _weight(A[i]) (bfloat16 or float)
             DJ = depth[yj, j0:j1]
             DI = depth[y, x0:x1]
             CD = cd[yj, j0:j1]
@@ -439,7 +515,7 @@ def _n_kernel(
             SW = sw[x0:x1]
             TO = total[x0:x1]
             for i in range(x1 - x0):
-                a = A[i]
+                a = _weight(A[i])
                 wk = CD[i] * a
                 # P_j - P_i = (d_j - d_i) r_j + d_i (r_j - r_i): no cancellation of two nearly
                 # equal points, which in float32 cost ~5e-5 relative at f ~ 500 px
@@ -801,21 +877,34 @@ def compact_affinity(
     sigma_color: float,
     dtype=np.float32,
     max_color_exponent: float = MAX_COLOR_EXPONENT,
+    bf16: bool | None = None,
 ) -> np.ndarray:
     """Half of :func:`affinity.bilateral_affinity` (the down and right neighbours), by symmetry.
 
     Args:
         image: ``(C, H, W)`` guide.
+        dtype: the weights' dtype (the kernels' maps' dtype).
+        bf16: store float32 weights as bfloat16 (``uint16``, the kernels widen them);
+            ``None``: :data:`BF16_AFFINITY` for float32, never for float64.
     Returns:
         ``(2 * len(offsets), H, W)``: channel ``2m`` weighs ``(o_m, 0)``, ``2m + 1`` weighs ``(0, o_m)``.
     """
     _require_numba()
     image = np.ascontiguousarray(image)
     offs = np.array([int(o) for o in offsets], np.int64)
-    out = np.empty((2 * len(offs),) + image.shape[1:], dtype=dtype)
+    if bf16 is None:
+        bf16 = BF16_AFFINITY and np.dtype(dtype) == np.float32
+    out = np.empty((2 * len(offs),) + image.shape[1:], dtype=np.uint16 if bf16 else dtype)
     with _LAUNCH:
         _affinity_nb(image, offs, float(sigma_spatial), float(sigma_color), float(max_color_exponent), out)
     return out
+
+
+def widen_affinity(aff: np.ndarray) -> np.ndarray:
+    """:func:`compact_affinity`'s maps as floats (bfloat16 ones widened to float32; others as they are)."""
+    if aff.dtype != np.uint16:
+        return aff
+    return (aff.astype(np.uint32) << 16).view(np.float32)
 
 
 #: the workqueue threading layer must not be entered by two threads at once (it aborts the
@@ -981,7 +1070,9 @@ def solve_level_numba(
         if isinstance(affinity, CompactAffinity):
             if tuple(int(o) for o in offsets) != affinity.offsets:
                 raise ValueError(f"affinity made for offsets {affinity.offsets}, not {tuple(offsets)}")
-            aff = affinity.maps[i].astype(np_dtype, copy=False)
+            aff = affinity.maps[i]
+            if aff.dtype != np.uint16 or np_dtype != np.float32:  # bfloat16 weights stay packed
+                aff = widen_affinity(aff).astype(np_dtype, copy=False)
             dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
         elif affinity is not None:
             aff = arr(affinity)
