@@ -9,7 +9,7 @@ model with the known poses, ``stereo/{depth,normal}_maps/*.bin``, ``patch-match.
 - (b) ``sparse``: pycolmap SIFT, sequential matching, triangulated with the known poses held fixed; no maps;
 - (c) ``mvs``: ``idnrefine mvs`` on the sparse workspace (its own prediction, PatchMatch by default, then its solver);
 - (d) ``speckled``: SGBM without left-right check, speckle filter or uniqueness test, ``.photometric.bin``;
-- (f) ``network``: case (c)'s command with the plane sweep pinned (``NETWORK_STAND_IN``): its prediction
+- (f) ``network``: case (c)'s command with the plane sweep and 3 matching views pinned (``NETWORK_STAND_IN``): its prediction
   (depth, confidence) of the references and their source
   views, every 4th pixel (1/4 resolution, as MVSNet writes ``depth_est``), written in the MVSNet layout by
   ``idnrefine.io.mvsnet`` (full-size cams and images, ``pair.txt``); run with ``idnrefine refine`` and scored
@@ -1342,6 +1342,8 @@ def score_network_view(seq: Recording, name: str, scene, refined, previews: Path
 #: on PatchMatch's (the default since 2026-12-21, 9x9 window) it gave tuning 0.058 / 0.962 against the
 #: probability filter's 0.070 / 0.932, check 0.134 / 0.864 against 0.117 / 0.861 (benchmarks/README.md)
 NETWORK_STAND_IN = "planesweep"
+#: and its matching views, pinned for the same reason (``mvs``'s default went 3 -> 4 on 2026-12-22)
+NETWORK_STAND_IN_MATCHING = 3
 
 
 def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuild: bool) -> dict:
@@ -1351,7 +1353,8 @@ def network_case(seq: Recording, refs: list[str], base: Path, ws_b: Path, rebuil
 
     folder = base / "f"
     mvs_out = folder / "mvs"
-    cached_run(mvs_out, [*mvs_args(ws_b, mvs_out, refs), "--predictor", NETWORK_STAND_IN], refs, rebuild)
+    stand_in = ["--predictor", NETWORK_STAND_IN, "--matching-views", str(NETWORK_STAND_IN_MATCHING)]
+    cached_run(mvs_out, [*mvs_args(ws_b, mvs_out, refs), *stand_in], refs, rebuild)
     ws, out = folder / "workspace", folder / "out"
     if rebuild or not (ws / "build.json").is_file():
         build_network(seq, mvs_out, refs, ws)
