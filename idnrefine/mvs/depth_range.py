@@ -150,12 +150,14 @@ def triangulate_tracks(
     the range's far-off ends (a near end of 0.09 m where the nearest surface is 1.5 m away).
 
     Returns:
-        ``(all_depths, verified_depths)``, each ``(M,)``, in the target camera.
+        ``(all_depths, verified_depths)``, each ``(M,)``, in the target camera; nothing is
+        verified (empty) where ``max_reprojection_px <= 0``.
     """
     f_t = _features(target, max_features)
     pairs = [(s, *_pair_points(target, s, f_t, _features(s, max_features), max_epipolar_px)) for s in sources]
     everything = np.concatenate([X[2] for _, _, X, _ in pairs]) if pairs else np.zeros(0)
-    return everything, verified_depths(target, pairs, max_reprojection_px)
+    verified = verified_depths(target, pairs, max_reprojection_px) if max_reprojection_px > 0 else np.zeros(0)
+    return everything, verified
 
 
 def verified_depths(target: View, pairs: list[tuple], max_reprojection_px: float) -> np.ndarray:
@@ -198,7 +200,7 @@ def auto_depth_range(target: View, sources: list[View], scene: Scene) -> tuple[t
     z_all = z_verified = np.zeros(0)
     if sources:
         z_all, z_verified = triangulate_tracks(target, sources[:RANGE_VIEWS], max_reprojection_px=VERIFY_PX)
-    z = z_verified if (VERIFY_PX > 0 and z_verified.size >= MIN_POINTS) else z_all
+    z = z_verified if z_verified.size >= MIN_POINTS else z_all  # z_verified is empty unless VERIFY_PX > 0
     if z.size >= MIN_POINTS:
         lo_hi = _widen(*np.percentile(z, [RANGE_PERCENTILE, 100 - RANGE_PERCENTILE]))
         return (*lo_hi, float(np.median(z))), "triangulated"

@@ -34,7 +34,7 @@ Measured: see ``benchmarks/README.md`` (``python benchmarks/solver.py``).
 Memory: the affinity is symmetric (``w_ij`` at ``i`` for offset ``(dy, dx)`` equals ``w_ji`` at
 ``j`` for ``(-dy, -dx)``, bit for bit), so :func:`compact_affinity` stores 8 of the 16 maps and the
 kernels read "up" and "left" neighbours' weights at the neighbour; in float32 as bfloat16, half
-the bytes (each row widened into an L1 buffer before use). A level then needs the 8 affinity maps
+the bytes (each weight widened by a bitcast where the inner loop reads it). A level then needs the 8 affinity maps
 (at 2 bytes a weight) plus 8 state maps (depth x2, conf_d x2, normal x3, conf_n). ``solve`` hands the
 kernels the maps it owns (``own=True``: no copies in, a batch of one shares the kernels' buffers
 out), the upsampling kernel applies ``take_prior`` in place (``merge``), and freed heap pages go
