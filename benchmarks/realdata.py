@@ -767,6 +767,7 @@ def cached_run(out: Path, args: list[str], refs: list[str], rebuild: bool) -> di
             return {**rec, "cached": True}
     if out.exists():
         shutil.rmtree(out)
+    out.parent.mkdir(parents=True, exist_ok=True)  # (f)'s f/mvs is its case folder's first file
     seconds = run_cli(args, out.parent / f"{out.name}.log")
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
     rec = {"args": args, "seconds": seconds, "seconds_per_view": seconds / len(refs),
