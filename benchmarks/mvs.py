@@ -43,7 +43,7 @@ from idnrefine.mvs import depth_range  # noqa: E402
 from idnrefine.mvs.patchmatch import PatchMatchConfig, PatchMatchPredictor, PatchMatchStage  # noqa: E402
 from idnrefine.mvs.planesweep import PlaneSweepConfig  # noqa: E402
 from idnrefine.mvs.predictor import PlaneSweepPredictor, load_predictor  # noqa: E402
-from idnrefine.mvs.stage import plan_views, predict_view, prediction_view  # noqa: E402
+from idnrefine.mvs.stage import geometric_view, plan_views, predict_view, prediction_view  # noqa: E402
 from idnrefine.options import MVS_CONSISTENCY, RUN_SOLVER, MvsOptions, RunOptions  # noqa: E402
 from idnrefine.refine import refine_view  # noqa: E402
 
@@ -65,7 +65,8 @@ def tuning(n: int) -> list[int]:
 
 def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
              cache: Path | None = None, consistency_views: int = CONSISTENCY_VIEWS,
-             cut: float = MIN_CONFIDENCE, tau: float = MVS_TAU) -> tuple[dict, dict, dict, float, float]:
+             cut: float = MIN_CONFIDENCE, tau: float = MVS_TAU,
+             geometric: str = "", geometric_sources: bool = False) -> tuple[dict, dict, dict, float, float]:
     plan = plan_views(scene, targets, matching_views=num_sources, consistency_views=consistency_views)
     consistency = dataclasses.replace(MVS_CONSISTENCY, min_confidence=cut, tau=tau)
     solver = dataclasses.replace(RUN_SOLVER, iterations=iterations)
@@ -85,15 +86,40 @@ def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
         if f is not None:
             f.parent.mkdir(parents=True, exist_ok=True)
             np.savez(f, seconds=t_pred[-1], **initial[name])
+    final = {v.name: initial[v.name] for v in targets}
+    checked = initial  # the maps of the consistency views
+    if geometric:  # the targets' geometric pass; their consistency views keep their photometric maps
+        t_geo = []
+        passed = [by[n] for n in plan.sources] if geometric_sources else targets
+        if geometric_sources:
+            final, checked = {}, {}
+        for v in passed:
+            f = None if cache is None else cache / f"geometric-{geometric}" / f"{Path(v.name).stem}.npz"
+            if f is not None and f.is_file():
+                with np.load(f) as z:
+                    final[v.name] = {k: z[k] for k in z.files if k != "seconds"}
+                    t_geo.append(float(z["seconds"]))
+                continue
+            t0 = time.time()
+            srcs = plan.sources[v.name]
+            final[v.name] = geometric_view(v, [by[n] for n in srcs], predictor, plan.ranges[v.name]["range"],
+                                           initial[v.name], [initial.get(n) for n in srcs])
+            t_geo.append(time.time() - t0)
+            if f is not None:
+                f.parent.mkdir(parents=True, exist_ok=True)
+                np.savez(f, seconds=t_geo[-1], **final[v.name])
+        print(f"geometric pass: {np.mean(t_geo):.1f} s per view", flush=True)
+        if geometric_sources:
+            checked = final
     rows_a, rows_f, rows_b, t_ref = [], [], [], []
     for v in targets:
         t0 = time.time()
-        nbs = [prediction_view(by[n], initial[n]) for n in plan.consistency[v.name]]
-        r = refine_view(prediction_view(v, initial[v.name]), nbs, consistency=consistency, solver=solver)
+        nbs = [prediction_view(by[n], checked[n]) for n in plan.consistency[v.name]]
+        r = refine_view(prediction_view(v, final[v.name]), nbs, consistency=consistency, solver=solver)
         t_ref.append(time.time() - t0)
-        rows_a.append(depth_metrics(initial[v.name]["depth"], v.gt_depth))
+        rows_a.append(depth_metrics(final[v.name]["depth"], v.gt_depth))
         # for reference: the initial depth where the predictor's own confidence is >= 0.5
-        rows_f.append(depth_metrics(np.where(initial[v.name]["confidence"] >= 0.5, initial[v.name]["depth"], 0),
+        rows_f.append(depth_metrics(np.where(final[v.name]["confidence"] >= 0.5, final[v.name]["depth"], 0),
                                     v.gt_depth))
         rows_b.append(depth_metrics(r.depth, v.gt_depth))
     return aggregate(rows_a), aggregate(rows_f), aggregate(rows_b), float(np.mean(t_pred)), float(np.mean(t_ref))
@@ -121,6 +147,11 @@ def main() -> None:
                     help="held-back: the last quarter (the reported figure); tuning: the first three quarters")
     ap.add_argument("--names", default="", help="comma-separated frame numbers as targets instead of --frames")
     ap.add_argument("--consistency-views", type=int, default=CONSISTENCY_VIEWS)
+    ap.add_argument("--geometric", default="", help="PatchMatch's geometric pass on the targets, tagged by this "
+                    "name in --cache (its config from --pm's geom_* keys); '': none")
+    ap.add_argument("--geometric-sources", action="store_true",
+                    help="with --geometric: every predicted view gets the pass, and targets are checked "
+                    "against their consistency views' geometric maps")
     ap.add_argument("--cut", type=float, default=MIN_CONFIDENCE, help="hybrid confidence cut")
     ap.add_argument("--tau", type=float, default=MVS_TAU, help="relative tolerance of the consistency check")
     ap.add_argument("--near-margin", type=float, default=depth_range.NEAR_MARGIN)
@@ -159,7 +190,7 @@ def main() -> None:
     if args.pm:
         kv = dict(x.split("=") for x in args.pm.split(","))
         def conv(k: str, v: str):
-            if k == "stages":
+            if k in ("stages", "geom_stages"):
                 return tuple(PatchMatchStage(float(a), int(b)) for a, b in (x.split(":") for x in v.split("/")))
             old = getattr(pm_cfg, k)
             return v in ("1", "true", "True") if isinstance(old, bool) else type(old)(v)
@@ -181,7 +212,9 @@ def main() -> None:
     for label, pred, nsrc in predictors:
         cache = None if args.cache is None else Path(args.cache) / label.split()[0]
         a, f, b, tp, tr = evaluate(pred, scene, targets, nsrc, args.iterations, cache,
-                                   args.consistency_views, args.cut, args.tau)
+                                   args.consistency_views, args.cut, args.tau,
+                                   args.geometric if label.startswith("patchmatch") else "",
+                                   args.geometric_sources)
         mp = h * w / 1e6
         cost = f" | {tp / mp:.1f} | {tp / mp / nsrc:.2f} |"
         row = lambda m: " | ".join(f"{m[k]:.3f}" for k in KEYS)  # noqa: E731

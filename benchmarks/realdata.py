@@ -23,7 +23,7 @@ single-scale solver.
 
     python benchmarks/realdata.py [--split check|tuning] [--cases a,b,c,d,f] [--views 12] [--cache DIR]
                                   [--json PATH] [--skip-mvs] [--rebuild] [--sfm-window 0]
-                                  [--plan-from poses|points] [--matching-views N]
+                                  [--plan-from poses|points] [--matching-views N] [--no-geometric]
 
 Split: ``tuning`` = the first three quarters of the sequence, ``check`` = the last quarter (the rule of
 ``benchmarks/mvs.py``); the SfM model, the stereo partners and idnrefine's source views all come from the
@@ -930,11 +930,14 @@ def main(argv: list[str] | None = None) -> dict:
                     help="pass --plan-from to case (c)'s idnrefine mvs (default: the CLI's own, poses)")
     ap.add_argument("--matching-views", type=int, default=None,
                     help="pass --matching-views to case (c)'s idnrefine mvs (default: the CLI's own)")
+    ap.add_argument("--no-geometric", action="store_true",
+                    help="pass --no-geometric to case (c)'s idnrefine mvs (PatchMatch without its geometric pass)")
     ap.add_argument("--sfm-window", type=int, default=0,
                     help="SfM on the frames within this many of a reference only (quick runs; 0: the whole split)")
     args = ap.parse_args(argv)
     MVS_EXTRA[:] = ["--plan-from", args.plan_from] if args.plan_from else []
     MVS_EXTRA.extend(["--matching-views", str(args.matching_views)] if args.matching_views else [])
+    MVS_EXTRA.extend(["--no-geometric"] if args.no_geometric else [])
     cases = [c for c in args.cases.split(",") if c and not (c in ("c", "f") and args.skip_mvs)]
     unknown = set(cases) - set(CASES)
     if unknown:

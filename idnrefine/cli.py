@@ -413,8 +413,11 @@ def _run_summary(s: dict, out: str) -> None:
     if s.get("coverage_before") is not None:
         per_view = s.get("seconds_per_view")
         predict = s.get("seconds_predict_per_view")
-        timing = (f", {predict:.1f} s/view prediction" if predict else "") + (
-            f", {per_view:.2f} s/view refinement" if per_view else ""
+        geometric = s.get("seconds_geometric_per_view")
+        timing = (
+            (f", {predict:.1f} s/view prediction" if predict else "")
+            + (f", {geometric:.1f} s/target geometric pass" if geometric else "")
+            + (f", {per_view:.2f} s/view refinement" if per_view else "")
         )
         click.echo(
             f"coverage {100 * s['coverage_before']:.1f}% -> {100 * s['coverage_after']:.1f}%, "
@@ -629,6 +632,12 @@ def demo_cmd(out, seed, device):
     help="Source images each target is matched against.",
 )
 @click.option(
+    "--geometric/--no-geometric",
+    default=_MVS.geometric,
+    show_default=True,
+    help="PatchMatch's geometric pass: refine each target once more against its sources' depth maps.",
+)
+@click.option(
     "--depth-range",
     nargs=2,
     type=float,
@@ -660,6 +669,7 @@ def mvs_cmd(
     predictor: str,
     weights: str | None,
     matching_views: int,
+    geometric: bool,
     depth_range: tuple[float, float] | None,
     plan_from: str,
     layout: str,
@@ -676,6 +686,7 @@ def mvs_cmd(
         predictor=predictor,
         weights=weights,
         matching_views=matching_views,
+        geometric=geometric,
         depth_range=(depth_range[0], depth_range[1]) if depth_range else None,
         plan_from=plan_from,
         layout=layout,

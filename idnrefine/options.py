@@ -381,6 +381,13 @@ class MvsOptions:
             near end 1.39 m where triangulation gives 0.83 m: 0.469 -> 0.146 on that view), and
             the views sharing the most points at >= 1 degree are a video's farther frames, on
             one side (0.905 -> 0.085 on another view). Posed folders have no points: the same.
+        geometric: PatchMatch's geometric pass (COLMAP's ``geom_consistency``; other predictors
+            have none): once every planned view is predicted, each target is refined again with
+            each source's cost plus the reprojection error through that source's prediction
+            (``mvs.patchmatch.PatchMatchConfig.geom_*``), and the targets are checked against
+            their neighbours' passes. On the 12 tuning frames of the posed folder (Abs Rel /
+            delta1 after the solver): 0.054 / 0.958 without, 0.049 / 0.966 with; the pass costs
+            ~0.4x a view's prediction (docs/mvs.md).
         layout: input layout (``auto`` detects it).
         frames: read only these frames of a posed folder (sources come only from these).
     """
@@ -388,6 +395,7 @@ class MvsOptions:
     predictor: str = "auto"
     weights: str | None = None
     matching_views: int = 4
+    geometric: bool = True
     depth_range: tuple[float, float] | None = None
     plan_from: str = "poses"
     layout: str = "auto"
@@ -399,6 +407,8 @@ class MvsOptions:
         if self.weights is not None and self.predictor in ("planesweep", "patchmatch"):
             raise _bad("weights", f"is for the network predictor, not --predictor {self.predictor}")
         _at_least("matching_views", self.matching_views, 1)
+        if not isinstance(self.geometric, bool):
+            raise _bad("geometric", f"must be true or false, got {self.geometric!r}")
         if self.depth_range is not None:
             lo, hi = self.depth_range
             if not (math.isfinite(lo) and math.isfinite(hi) and 0 < lo < hi):

@@ -198,6 +198,8 @@ class PredictJob:
         name: the view to predict; sources: its matching views.
         depth_range: ``(near, far)`` to sweep.
         options, mvs: the run's options (``max_image_size``, device; predictor and weights).
+        geometric: the target's geometric pass (``MvsOptions.geometric``) from the predictions
+            of it and its sources cached in ``out``, instead of its prediction.
     """
 
     source: RunInput
@@ -207,6 +209,7 @@ class PredictJob:
     depth_range: tuple[float, float]
     options: RunOptions
     mvs: MvsOptions
+    geometric: bool = False
 
 
 @dataclass(frozen=True)
@@ -220,6 +223,8 @@ class ViewJob:
         depth_scale: depth scale of the PNG copies.
         options: the run's options.
         consistency: the hybrid confidence's options (the input's preset unless given).
+        geometric: ``mvs``: the target and the views it is checked against start from their
+            geometric passes instead of their predictions.
     """
 
     source: RunInput
@@ -229,6 +234,7 @@ class ViewJob:
     depth_scale: float
     options: RunOptions
     consistency: ConsistencyOptions
+    geometric: bool = False
 
 
 def _working(scene: Scene, name: str, max_image_size: int | None) -> View:
@@ -236,10 +242,11 @@ def _working(scene: Scene, name: str, max_image_size: int | None) -> View:
 
 
 def predict_job(job: PredictJob, scene: Scene | None = None, predictor: Any = None) -> dict:
-    """Predict one view and cache it in the output workspace; returns its stats."""
+    """Predict one view (or run its geometric pass) and cache it in the output workspace; returns
+    its stats."""
     from idnrefine.io.workspace import OutputWorkspace
     from idnrefine.mvs.predictor import load_predictor
-    from idnrefine.mvs.stage import predict_view
+    from idnrefine.mvs.stage import geometric_view, predict_view
     from idnrefine.tensors import resolve_device
 
     t0 = time.perf_counter()
@@ -247,15 +254,20 @@ def predict_job(job: PredictJob, scene: Scene | None = None, predictor: Any = No
     dev = resolve_device(job.options.device)
     predictor = predictor or load_predictor(job.mvs, device=dev)
     size = job.options.max_image_size
-    pred = predict_view(
-        _working(scene, job.name, size),
-        [_working(scene, s, size) for s in job.sources],
-        predictor,
-        job.depth_range,
-        device=dev,
+    ow = OutputWorkspace(job.out)
+    target = _working(scene, job.name, size)
+    sources = [_working(scene, s, size) for s in job.sources]
+    if not job.geometric:
+        ow.save_prediction(job.name, predict_view(target, sources, predictor, job.depth_range, device=dev))
+        return {"seconds_predict": round(time.perf_counter() - t0, 4)}
+    initial = ow.load_prediction(job.name)
+    if initial is None:
+        raise IdnError(f"view {job.name}: its mvs prediction is missing (rerun to predict it)", ow.root / "mvs")
+    pred = geometric_view(
+        target, sources, predictor, job.depth_range, initial, [ow.load_prediction(s) for s in job.sources], device=dev
     )
-    OutputWorkspace(job.out).save_prediction(job.name, pred)
-    return {"seconds_predict": round(time.perf_counter() - t0, 4)}
+    ow.save_prediction(job.name, pred, kind="geometric")
+    return {"seconds_geometric": round(time.perf_counter() - t0, 4)}
 
 
 def _predicted(view: View, pred: dict[str, np.ndarray] | None, out: str) -> View:
@@ -282,7 +294,10 @@ def _raw_prediction(target: View, full: View) -> RefineResult:
 
 
 def compute_view(
-    job: ViewJob, scene: Scene | None = None, predictions: dict[str, dict[str, np.ndarray]] | None = None
+    job: ViewJob,
+    scene: Scene | None = None,
+    predictions: dict[str, dict[str, np.ndarray]] | None = None,
+    geometric: dict[str, dict[str, np.ndarray]] | None = None,
 ) -> tuple[dict, Callable[[], None]]:
     """Refine one target: its stats and a callable that writes it (atomically, the preview last).
 
@@ -305,9 +320,11 @@ def compute_view(
         layout = WorkspaceLayout(job.out)
 
         def pred(name: str) -> dict[str, np.ndarray] | None:
-            got = predictions.get(name) if predictions is not None else None
-            return got if got is not None else layout.load_prediction(name)
+            cached = geometric if job.geometric else predictions
+            got = cached.get(name) if cached is not None else None
+            return got if got is not None else layout.load_prediction(name, kind)
 
+        kind = "geometric" if job.geometric else "initial"
         target = _predicted(target, pred(job.name), job.out)
         sources = [_predicted(s, pred(s.name), job.out) for s in sources]
         d0 = np.asarray(target.depth)
@@ -638,7 +655,10 @@ def _run_locked(
     ow.overwrite = o.overwrite or bool(changed)
     per_view_extra: dict[str, dict] = {}
     predictions: dict[str, dict[str, np.ndarray]] = {}
+    geometric: dict[str, dict[str, np.ndarray]] = {}
     seconds_predict: list[float] = []
+    seconds_geometric: list[float] = []
+    geometric_on = False
     ow.write_manifest(manifest)
 
     say("select", 0, 1)
@@ -703,6 +723,38 @@ def _run_locked(
             if got is not None:
                 predictions[n] = got
         predictor_name = manifest["options"]["mvs"]["resolved"]  # run_views resolved it for the identity
+        geometric_on = m.geometric and predictor_name == "patchmatch"
+        if geometric_on:
+            # every predicted view gets the pass (a target is checked against its neighbours'
+            # passes); one whose own or a source's prediction is new in this run is redone
+            fresh = set(need)
+            gjobs = [
+                PredictJob(src, str(out), n, tuple(srcs), tuple(plan.ranges[n]["range"]), o, m, True)
+                for n, srcs in plan.sources.items()
+                if o.overwrite
+                or n in fresh
+                or any(x in fresh for x in srcs)
+                or ow.load_prediction(n, "geometric") is None
+            ]
+            say("geometric", 0, len(gjobs))
+            if gjobs and predictor is None and (o.workers > 1 or o.scheduler is not None):
+                done_g: list[str] = []
+
+                def passed(name: str, stats: dict) -> None:
+                    done_g.append(name)
+                    seconds_geometric.append(stats["seconds_geometric"])
+                    say("geometric", len(done_g), len(gjobs))
+
+                _run_jobs(gjobs, o, passed)
+            else:
+                for i, j in enumerate(gjobs):
+                    say("geometric", i, len(gjobs))
+                    seconds_geometric.append(predict_job(j, scene, predictor_obj)["seconds_geometric"])
+            say("geometric", len(gjobs), len(gjobs))
+            for n in plan.sources:
+                got = ow.load_prediction(n, "geometric")
+                if got is not None:
+                    geometric[n] = got
 
     # the PNG scale: the workspace's own on resume, else from this run's (plausible) input depths
     depth_scale = None if o.overwrite else ow.read_depth_scale()
@@ -723,7 +775,9 @@ def _run_locked(
     per_view: dict[str, dict] = dict((previous or {}).get("per_view") or {})
     refined: list[str] = []
     n_targets = len(targets)
-    jobs = [ViewJob(src, str(out), n, tuple(sources.get(n, [])), depth_scale, o, consistency) for n in todo]
+    jobs = [
+        ViewJob(src, str(out), n, tuple(sources.get(n, [])), depth_scale, o, consistency, geometric_on) for n in todo
+    ]
     say("view", len(skipped), n_targets)
 
     def finished(name: str, stats: dict) -> None:
@@ -750,7 +804,7 @@ def _run_locked(
             try:
                 for job in jobs:
                     say("refine", len(skipped) + len(refined), n_targets)
-                    stats, write = compute_view(job, scene, predictions if is_mvs else None)
+                    stats, write = compute_view(job, scene, predictions if is_mvs else None, geometric)
                     settle(pending)
                     pending = (writer.submit(write), job.name, stats)
                 settle(pending)
@@ -797,6 +851,8 @@ def _run_locked(
         "rejected": _mean(rows, "rejected"),
         "seconds_per_view": _mean([per_view[n] for n in refined], "seconds"),
         "seconds_predict_per_view": float(np.mean(seconds_predict)) if seconds_predict else None,
+        "seconds_geometric_per_view": float(np.mean(seconds_geometric)) if seconds_geometric else None,
+        "geometric": geometric_on,
         "sparse_points": points,
         "per_view": per_view,
     }

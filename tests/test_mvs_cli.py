@@ -56,11 +56,14 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     _run(["fuse", str(out), "-o", str(tmp_path / "mesh.ply"), "--device", "cpu"])
     assert (tmp_path / "mesh.ply").stat().st_size > 1000
     # the predictor's raw maps are COLMAP photometric maps beside the refined (geometric) ones:
-    # exactly the cached prediction, holes and all, which COLMAP's fusion and ours both read
+    # exactly the cached prediction the solver started from (the target's geometric pass), holes
+    # and all, which COLMAP's fusion and ours both read
+    assert s["geometric"] and s["seconds_geometric_per_view"] > 0
     raw = read_output_workspace(out, map_type="photometric")
     lay = WorkspaceLayout(out)
     for v, r in zip(ws.views, raw.views):
-        pred = lay.load_prediction(v.name)
+        pred = lay.load_prediction(v.name, "geometric")
+        assert not np.array_equal(pred["depth"], lay.load_prediction(v.name)["depth"])
         assert np.array_equal(r.depth, np.where(np.isfinite(pred["depth"]) & (pred["depth"] > 0), pred["depth"], 0))
         assert np.allclose(r.confidence, np.clip(pred["confidence"], 0, 1))
         h, w = r.depth.shape

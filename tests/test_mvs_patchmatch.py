@@ -134,10 +134,13 @@ def test_cli_mvs_predictor_patchmatch_end_to_end(tmp_path):
     folder = write_idn_folder(tmp_path / "posed", views)
     out = tmp_path / "out"
     r = CliRunner().invoke(main, ["mvs", str(folder), "-o", str(out), "--predictor", "patchmatch",
-                                  "--matching-views", "2", "--device", "cpu", "--iterations", "3"])
+                                  "--matching-views", "2", "--device", "cpu", "--iterations", "3", "--no-geometric"])
     assert r.exit_code == 0, (r.output, r.exception)
     s = json.loads((out / "summary.json").read_text())
     assert s["predictor"] == "patchmatch" and s["views"] == 4
+    # without the geometric pass (the default runs it: tests/test_mvs_cli.py) none is computed
+    assert s["geometric"] is False and s["seconds_geometric_per_view"] is None
+    assert not (out / "mvs" / "geometric").exists() and len(list((out / "mvs" / "initial").iterdir())) == 4
     r = CliRunner().invoke(main, ["eval", str(out), str(folder)])
     assert r.exit_code == 0, (r.output, r.exception)
     ev = json.loads((out / "eval.json").read_text())
@@ -158,3 +161,47 @@ def test_a_near_end_close_to_the_camera_does_not_cut_the_far_depths(room):
     assert (m & far).sum() > 0.5 * far.sum(), ((m & far).sum(), far.sum())
     rel = np.abs(r.depth - t.gt_depth)[m] / t.gt_depth[m]
     assert np.median(rel) < 0.01, np.median(rel)
+
+
+def _geometric(view, sources, source_depths, cfg):
+    """The geometric pass of ``view`` from a one-iteration photometric start, as :func:`_run`'s range."""
+    start = _run(view, sources, dataclasses.replace(cfg, stages=(PatchMatchStage(0.5, 1),)))
+    g = view.gt_depth[view.gt_depth > 0]
+    srcs = np.stack([_gray(s.image) for s in sources])
+    T = np.stack([s.cam_from_world @ np.linalg.inv(view.cam_from_world) for s in sources])
+    Ks = np.stack([s.K for s in sources])
+    r = patch_match(_gray(view.image), srcs, view.K, Ks, T, float(g.min() / 1.5), float(g.max() * 1.5), cfg,
+                    source_depths=source_depths, init=(start.depth, start.normal))
+    return start, r
+
+
+def _median_rel(r, view):
+    m = (view.gt_depth > 0) & (r.depth > 0)
+    return float(np.median(np.abs(r.depth - view.gt_depth)[m] / view.gt_depth[m]))
+
+
+def test_the_geometric_pass_pulls_depth_to_the_sources_depth_maps(room):
+    """COLMAP's geometric consistency: with the sources' true depths the reprojection term halves
+    the error of a photometric-only refinement of the same start (measured median 0.28 % against
+    0.49 %, from 3.1 %); a source without a depth map votes photometrically only (the pass then
+    equals one with the term off, bit for bit), rather than costing every hypothesis the maximum;
+    sources whose depths are all 10 % too far pull the depth after them (measured 5.8 %)."""
+    t = room.views[1]
+    srcv = [room.views[0], room.views[2], room.views[3]]
+    truth = np.stack([s.gt_depth for s in srcv]).astype(np.float32)
+    cfg = dataclasses.replace(QUICK, geom_stages=(PatchMatchStage(1.0, 1),))
+    start, exact = _geometric(t, srcv, truth, cfg)
+    _, none = _geometric(t, srcv, np.zeros_like(truth), cfg)
+    _, off = _geometric(t, srcv, truth, dataclasses.replace(cfg, geom_weight=0.0))
+    _, far = _geometric(t, srcv, truth * 1.1, cfg)
+    assert np.array_equal(none.depth, off.depth) and np.array_equal(none.confidence, off.confidence)
+    assert _median_rel(exact, t) < 0.7 * _median_rel(off, t) < 0.7 * _median_rel(start, t), (
+        _median_rel(exact, t), _median_rel(off, t), _median_rel(start, t))
+    assert _median_rel(far, t) > 0.04
+    assert (exact.confidence > 0.5).mean() > 0.6
+    with pytest.raises(ValueError, match="both"):
+        patch_match(_gray(t.image), np.stack([_gray(s.image) for s in srcv]), t.K, np.stack([s.K for s in srcv]),
+                    np.stack([s.cam_from_world @ np.linalg.inv(t.cam_from_world) for s in srcv]), 1.0, 9.0, cfg,
+                    source_depths=truth)
+    with pytest.raises(IdnError, match="geom_stages"):
+        PatchMatchConfig(geom_stages=()).check()

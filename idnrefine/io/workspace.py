@@ -16,6 +16,7 @@
       previews/NAME.png                    strip: image | input depth | depth | normal | confidence
       previews/NAME.{depth,normal,confidence}.png
       mvs/initial/NAME.npz                 ``idnrefine mvs``: the predictor's maps (resume cache)
+      mvs/geometric/NAME.npz               ... a target's geometric pass (``MvsOptions.geometric``)
       summary.json                         docs/formats.md: one schema for ``colmap`` and ``mvs``
 
 :class:`WorkspaceLayout` names every one of these paths and reads back what the workspace itself
@@ -72,6 +73,8 @@ MANIFEST = "manifest.json"
 #: held (flock) while a run writes the workspace
 LOCK = ".idnrefine.lock"
 _KIND_SUFFIX = {"png": ".png", "exr": ".exr", "npy": ".npy", "pfm": ".pfm"}
+#: cached ``mvs`` predictions: the predictor's own (every planned view), a target's geometric pass
+PREDICTION_KINDS = ("initial", "geometric")
 
 
 def _json_default(o):
@@ -194,8 +197,11 @@ class WorkspaceLayout:
     def lock_path(self) -> Path:
         return self.root / LOCK
 
-    def prediction_path(self, name: str) -> Path:
-        return self._at("mvs", "initial", f"{name}.npz")
+    def prediction_path(self, name: str, kind: str = "initial") -> Path:
+        """``initial``: the predictor's maps; ``geometric``: a target's geometric pass."""
+        if kind not in PREDICTION_KINDS:
+            raise ValueError(f"prediction kind must be one of {PREDICTION_KINDS}, got {kind!r}")
+        return self._at("mvs", kind, f"{name}.npz")
 
     # ----------------------------------------------------------------- reading back its own files
     def is_done(self, name: str) -> bool:
@@ -235,9 +241,9 @@ class WorkspaceLayout:
         """``summary.json`` as a dict, or None (absent or unreadable)."""
         return self._read_json(self.summary_path())
 
-    def load_prediction(self, name: str) -> dict[str, np.ndarray] | None:
+    def load_prediction(self, name: str, kind: str = "initial") -> dict[str, np.ndarray] | None:
         """A cached ``mvs`` prediction (``depth``, ``normal``, ``confidence``, ...), or None."""
-        p = self.prediction_path(name)
+        p = self.prediction_path(name, kind)
         if not p.is_file():
             return None
         try:
@@ -264,11 +270,11 @@ class OutputWorkspace(WorkspaceLayout):
             raise IdnError("output workspace exists and is not a folder", self.root)
         self.root.mkdir(parents=True, exist_ok=True)
 
-    def save_prediction(self, name: str, arrays: dict[str, np.ndarray]) -> Path:
+    def save_prediction(self, name: str, arrays: dict[str, np.ndarray], kind: str = "initial") -> Path:
         """Cache an ``mvs`` prediction (compressed ``.npz``, atomically)."""
         from idnrefine.io.atomic import atomic_path
 
-        path = self.prediction_path(name)
+        path = self.prediction_path(name, kind)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as f:
                 np.savez_compressed(f, **arrays)  # type: ignore[arg-type]  # numpy's stub types **kwds as bool

@@ -27,8 +27,11 @@ view every pixel carries a plane hypothesis: a depth and a camera-frame normal.
    full resolution from the upsampled planes (texture-poor indoor views need the coarse stage's
    larger effective window).
 
-Geometric consistency across views is left to the hybrid confidence of ``idnrefine.refine``
-(the targets' predictions are checked against their consistency views' predictions there).
+7. **Geometric pass** (COLMAP's ``geom_consistency``, ACMM's): once every view has its photometric
+   planes, each view is refined again from them with each source's cost plus
+   ``geom_weight * min(e, geom_max_px)``, ``e`` the forward-backward reprojection error in pixels
+   through the source's own depth map (``patch_match(..., source_depths=, init=)``). The hybrid
+   confidence of ``idnrefine.refine`` then checks the targets against their neighbours' passes.
 
 The kernels are ``@njit(parallel=True, fastmath=True, cache=True)``, ``prange`` over the rows of
 one checkerboard colour; random numbers are a hash of (seed, stage, iteration, pixel, draw), so a
@@ -126,6 +129,17 @@ class PatchMatchConfig:
         fitted_normals: take normals from the depth by plane fitting (as the plane sweep) instead
             of PatchMatch's own planes.
         seed: of the hashed random numbers.
+        geom_stages: the geometric pass's schedule (``patch_match(..., source_depths=)``; it starts
+            from the photometric planes, so its stages refine: ``fine_perturbation``). One
+            iteration at full size: 12 tuning frames of the bar, Abs Rel / δ1 after the solver
+            (targets only, weight 0.3) 0.051 / 0.962; 2 iterations 0.053 / 0.960 at 2.2x the time;
+            2 at half size + 1 at full 0.053 / 0.961 (photometric only: 0.054 / 0.958).
+        geom_weight: weight of the reprojection error in each source's cost (COLMAP's
+            ``geom_consistency_regularizer``: 0.3; ACMM 0.2). 0.5: the same frames with every
+            predicted view passed, 0.049 / 0.966 (0.3: 0.050 / 0.965; targets only: 0.2 0.055 /
+            0.957, 0.3 0.051 / 0.962, 0.5 0.051 / 0.963).
+        geom_max_px: the reprojection error is clipped here (COLMAP's ``geom_consistency_max_cost``:
+            3; 5 measured the same, 0.051 / 0.962).
     """
 
     stages: Sequence[PatchMatchStage] = field(
@@ -150,11 +164,16 @@ class PatchMatchConfig:
     min_views: int = 2
     fitted_normals: bool = False
     seed: int = 0
+    geom_stages: Sequence[PatchMatchStage] = (PatchMatchStage(1.0, 1),)
+    geom_weight: float = 0.5
+    geom_max_px: float = 3.0
 
     def check(self) -> PatchMatchConfig:
         """IdnError naming the first parameter out of its range."""
-        if not self.stages or any(s.scale <= 0 or s.scale > 1 or s.iterations < 1 for s in self.stages):
-            raise IdnError(f"patchmatch stages need 0 < scale <= 1 and iterations >= 1, got {self.stages!r}")
+        for name in ("stages", "geom_stages"):
+            st = getattr(self, name)
+            if not st or any(s.scale <= 0 or s.scale > 1 or s.iterations < 1 for s in st):
+                raise IdnError(f"patchmatch {name} need 0 < scale <= 1 and iterations >= 1, got {st!r}")
         for name, low in (
             ("window", 1),
             ("step", 1),
@@ -167,11 +186,13 @@ class PatchMatchConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < low:
                 raise IdnError(f"patchmatch {name} must be an integer >= {low}, got {v!r}")
-        for name in ("sigma_spatial", "sigma_color", "good_threshold", "bad_threshold", "beta", "conf_sigma"):
+        for name in (
+            "sigma_spatial", "sigma_color", "good_threshold", "bad_threshold", "beta", "conf_sigma", "geom_max_px"
+        ):  # fmt: skip
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise IdnError(f"patchmatch {name} must be > 0, got {v!r}")
-        for name in ("perturbation", "fine_perturbation", "min_texture", "end_margin"):
+        for name in ("perturbation", "fine_perturbation", "min_texture", "end_margin", "geom_weight"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise IdnError(f"patchmatch {name} must be >= 0, got {v!r}")
@@ -326,9 +347,11 @@ def _view_cost(ref, src, wts, stats, x, y, wdy, wdx, h0, h1, h2, h3, h4, h5, h6,
     return min(2.0, max(0.0, 1.0 - ncc))
 
 
-def _all_costs(ref, srcs, A, b, kinv, wts, stats, x, y, wdy, wdx, d, n0, n1, n2, sel, out):
+def _all_costs(ref, srcs, A, b, kinv, wts, stats, geo, x, y, wdy, wdx, d, n0, n1, n2, sel, out):
     """Per-source costs of the plane ``(d, n)`` at ``(x, y)`` into ``out (S,)``; only sources with
-    ``sel[j] > 0`` are computed (the rest get 2)."""
+    ``sel[j] > 0`` are computed (the rest get 2). ``geo`` = ``(source depths (S, Hs, Ws), A^-1
+    (S, 3, 3), weights (S,), max_px)``: each judged cost gets ``weights[j] * min(reprojection error,
+    max_px)`` (weight 0: that source votes photometrically only)."""
     rx = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
     ry = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
     rz = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
@@ -347,6 +370,38 @@ def _all_costs(ref, srcs, A, b, kinv, wts, stats, x, y, wdy, wdx, d, n0, n1, n2,
             A[j, 1, 0] + b[j, 1] * m0, A[j, 1, 1] + b[j, 1] * m1, A[j, 1, 2] + b[j, 1] * m2,
             A[j, 2, 0] + b[j, 2] * m0, A[j, 2, 1] + b[j, 2] * m1, A[j, 2, 2] + b[j, 2] * m2,
         )  # fmt: skip
+        if geo[2][j] > 0.0 and out[j] < MAX_COST:
+            out[j] = min(MAX_COST - 1e-3, out[j] + geo[2][j] * _reprojection(A, b, geo[0], geo[1], geo[3], j, x, y, d))
+
+
+def _reprojection(A, b, srcd, Ainv, max_px, j, x, y, d):
+    """Forward-backward reprojection error in target pixels of depth ``d`` at ``(x, y)`` through
+    source ``j``'s depth map ``srcd[j]`` (COLMAP's geometric consistency), at most ``max_px``."""
+    hs, ws = srcd.shape[1], srcd.shape[2]
+    p0 = d * (A[j, 0, 0] * x + A[j, 0, 1] * y + A[j, 0, 2]) + b[j, 0]
+    p1 = d * (A[j, 1, 0] * x + A[j, 1, 1] * y + A[j, 1, 2]) + b[j, 1]
+    p2 = d * (A[j, 2, 0] * x + A[j, 2, 1] * y + A[j, 2, 2]) + b[j, 2]
+    if p2 <= 1e-9:
+        return max_px
+    u = p0 / p2
+    v = p1 / p2
+    iu = np.int64(math.floor(u + 0.5))
+    iv = np.int64(math.floor(v + 0.5))
+    if iu < 0 or iv < 0 or iu >= ws or iv >= hs:
+        return max_px
+    ds = srcd[j, iv, iu]
+    if ds <= 0.0:
+        return max_px
+    # the source's point back in the target: K X_t = A^-1 (d_s [u, v, 1] - b)
+    q0 = ds * u - b[j, 0]
+    q1 = ds * v - b[j, 1]
+    q2 = ds - b[j, 2]
+    r2 = Ainv[j, 2, 0] * q0 + Ainv[j, 2, 1] * q1 + Ainv[j, 2, 2] * q2
+    if r2 <= 1e-9:
+        return max_px
+    ex = (Ainv[j, 0, 0] * q0 + Ainv[j, 0, 1] * q1 + Ainv[j, 0, 2] * q2) / r2 - x
+    ey = (Ainv[j, 1, 0] * q0 + Ainv[j, 1, 1] * q1 + Ainv[j, 1, 2] * q2) / r2 - y
+    return min(max_px, math.sqrt(ex * ex + ey * ey))
 
 
 def _hash(a, b):
@@ -388,7 +443,7 @@ def _init_kernel(depth, normal, kinv, inv_near, inv_far, key):
             normal[y, x, 0], normal[y, x, 1], normal[y, x, 2] = _random_normal(p, 2, rx, ry, rz)
 
 
-def _score_kernel(ref, srcs, A, b, kinv, wts, stats, wdy, wdx, depth, normal, fallback_k, vcost, cost, nviews):
+def _score_kernel(ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, depth, normal, fallback_k, vcost, cost, nviews):
     """Per-source costs of the current planes and their cost: mean of the ``fallback_k`` best."""
     h, w = depth.shape
     s = srcs.shape[0]
@@ -397,7 +452,7 @@ def _score_kernel(ref, srcs, A, b, kinv, wts, stats, wdy, wdx, depth, normal, fa
         out = np.empty(s)
         sel = np.ones(s)
         for x in range(w):
-            _all_costs(ref, srcs, A, b, kinv, wts, stats, x, y, wdy, wdx, depth[y, x],
+            _all_costs(ref, srcs, A, b, kinv, wts, stats, geo, x, y, wdy, wdx, depth[y, x],
                        normal[y, x, 0], normal[y, x, 1], normal[y, x, 2], sel, out)  # fmt: skip
             for j in range(s):
                 vcost[j, y, x] = out[j]
@@ -408,7 +463,7 @@ def _score_kernel(ref, srcs, A, b, kinv, wts, stats, wdy, wdx, depth, normal, fa
 
 
 def _pass_kernel(
-    ref, srcs, A, b, kinv, wts, stats, wdy, wdx, rdy, rdx, rcount,
+    ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, rdy, rdx, rcount,
     depth, normal, vcost, cost, nviews,
     colour, it, key, inv_near, inv_far, perturb,
     good_thr, bad_thr, n_good, n_bad, beta, fallback_k,
@@ -462,7 +517,7 @@ def _pass_kernel(
                 cd[nc, 1] = n0
                 cd[nc, 2] = n1
                 cd[nc, 3] = n2
-                _all_costs(ref, srcs, A, b, kinv, wts, stats, x, y, wdy, wdx, dp, n0, n1, n2, ones, out)
+                _all_costs(ref, srcs, A, b, kinv, wts, stats, geo, x, y, wdy, wdx, dp, n0, n1, n2, ones, out)
                 for j in range(s):
                     cc[nc, j] = out[j]
                 nc += 1
@@ -548,7 +603,7 @@ def _pass_kernel(
                     dd, a0, a1, a2 = d_pert, q0, q1, q2
                 if a0 * rx + a1 * ry + a2 * rz >= -1e-6:
                     continue
-                _all_costs(ref, srcs, A, b, kinv, wts, stats, x, y, wdy, wdx, dd, a0, a1, a2, wv, out)
+                _all_costs(ref, srcs, A, b, kinv, wts, stats, geo, x, y, wdy, wdx, dd, a0, a1, a2, wv, out)
                 c = 0.0
                 for j in range(s):
                     c += wv[j] * out[j]
@@ -560,7 +615,7 @@ def _pass_kernel(
                     normal[y, x, 1] = a1
                     normal[y, x, 2] = a2
                     # the unselected sources' costs too: the next iteration's weights may pick them
-                    _all_costs(ref, srcs, A, b, kinv, wts, stats, x, y, wdy, wdx, dd, a0, a1, a2, ones, out)
+                    _all_costs(ref, srcs, A, b, kinv, wts, stats, geo, x, y, wdy, wdx, dd, a0, a1, a2, ones, out)
                     for j in range(s):
                         vcost[j, y, x] = out[j]
             cost[y, x] = cur
@@ -570,6 +625,7 @@ def _pass_kernel(
 if HAVE_NUMBA:
     _view_cost = _inline(_view_cost)
     _all_costs = _inline(_all_costs)
+    _reprojection = _inline(_reprojection)
     _hash = _inline(_hash)
     _facing = _inline(_facing)
     _random_normal = _inline(_random_normal)
@@ -605,6 +661,28 @@ def _upsample_planes(depth: np.ndarray, normal: np.ndarray, h: int, w: int) -> t
     return np.ascontiguousarray(depth[ys][:, xs]), np.ascontiguousarray(normal[ys][:, xs])
 
 
+def _stage_maps(image, sources, K, K_src, R, t, h, w, hs, ws, scale):
+    """The images, intrinsics and homography parts of one stage (scaled by ``scale``)."""
+    sh, sw = max(8, round(h * scale)), max(8, round(w * scale))
+    shs, sws = max(8, round(hs * scale)), max(8, round(ws * scale))
+    # float32 maps: the kernels' scalar maths is float64, but the gathers stay in cache
+    ref = np.ascontiguousarray(_resize(image[None].astype(np.float32), sh, sw)[0])
+    srcs = np.ascontiguousarray(_resize(sources.astype(np.float32), shs, sws))
+    k_t = _scaled_K(K, sw / w, sh / h)
+    k_s = np.stack([_scaled_K(K_src[j], sws / ws, shs / hs) for j in range(len(K_src))])
+    kinv = np.linalg.inv(k_t)
+    A = np.ascontiguousarray(k_s @ R @ kinv)
+    b = np.ascontiguousarray(np.einsum("sij,sj->si", k_s, t))
+    return ref, srcs, kinv, A, b
+
+
+def _nearest(maps: np.ndarray, h: int, w: int) -> np.ndarray:
+    """``(S, H0, W0)`` depth maps to ``(S, h, w)`` by nearest neighbour (depths are not averaged)."""
+    ys = np.minimum((np.arange(h) + 0.5) * maps.shape[1] / h, maps.shape[1] - 1).astype(np.int64)
+    xs = np.minimum((np.arange(w) + 0.5) * maps.shape[2] / w, maps.shape[2] - 1).astype(np.int64)
+    return np.ascontiguousarray(maps[:, ys][:, :, xs], dtype=np.float32)
+
+
 def patch_match(
     image: np.ndarray,
     sources: np.ndarray,
@@ -614,6 +692,9 @@ def patch_match(
     depth_min: float,
     depth_max: float,
     config: PatchMatchConfig | None = None,
+    *,
+    source_depths: np.ndarray | None = None,
+    init: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> PatchMatchResult:
     """PatchMatch stereo of one target against its sources.
 
@@ -622,12 +703,21 @@ def patch_match(
         sources: ``(S, Hs, Ws)`` source grey intensities 0-255.
         K: ``(3, 3)``; K_src: ``(S, 3, 3)``; src_from_tgt: ``(S, 4, 4)`` source-from-target poses.
         depth_min, depth_max: the depth range (widened by ``config.range_widen``).
+        source_depths: ``(S, Hs', Ws')`` the sources' own depth maps (0: none), any size: the
+            geometric pass (COLMAP's ``geom_consistency``): ``config.geom_stages`` starting from
+            ``init``, each source's cost plus ``geom_weight * min(reprojection error, geom_max_px)``
+            (``geom_max_px`` where the source has no depth there; a source whose map is all 0 has
+            no geometric term).
+        init: ``(depth (H, W), normal (H, W, 3))`` the photometric result to start the geometric
+            pass from (pixels with depth 0 start from random planes); needed with ``source_depths``.
     Returns:
         :class:`PatchMatchResult` at the target's resolution.
     """
     cfg = (config or PatchMatchConfig()).check()
     if not (0 < depth_min < depth_max):
         raise ValueError(f"need 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
+    if (source_depths is None) != (init is None):
+        raise ValueError("the geometric pass needs both source_depths and init")
     near, far = depth_min / cfg.range_widen, depth_max
     inv_near, inv_far = 1.0 / near, 1.0 / far
     h, w = image.shape
@@ -635,18 +725,31 @@ def patch_match(
     wdy, wdx = window_offsets(cfg.window, cfg.step)
     rdy, rdx, rcount = checkerboard_regions()
     R, t = src_from_tgt[:, :3, :3], src_from_tgt[:, :3, 3]
+    geometric = source_depths is not None
+    stages = cfg.geom_stages if geometric else cfg.stages
     depth = normal = None
-    for si, stage in enumerate(cfg.stages):
-        sh, sw = max(8, round(h * stage.scale)), max(8, round(w * stage.scale))
-        shs, sws = max(8, round(hs * stage.scale)), max(8, round(ws * stage.scale))
-        # float32 maps: the kernels' scalar maths is float64, but the gathers stay in cache
-        ref = np.ascontiguousarray(_resize(image[None].astype(np.float32), sh, sw)[0])
-        srcs = np.ascontiguousarray(_resize(sources.astype(np.float32), shs, sws))
-        k_t = _scaled_K(K, sw / w, sh / h)
-        k_s = np.stack([_scaled_K(K_src[j], sws / ws, shs / hs) for j in range(s)])
-        kinv = np.linalg.inv(k_t)
-        A = np.ascontiguousarray(k_s @ R @ kinv)
-        b = np.ascontiguousarray(np.einsum("sij,sj->si", k_s, t))
+    if init is not None:
+        if init[0].shape != (h, w) or init[1].shape != (h, w, 3):
+            raise ValueError(f"init maps must be ({h}, {w}) and ({h}, {w}, 3)")
+        depth = np.ascontiguousarray(init[0], dtype=np.float64)
+        normal = np.ascontiguousarray(init[1], dtype=np.float64)
+        missing = ~(np.isfinite(depth) & (depth > 0)) | ~np.isfinite(normal).all(-1)
+        if missing.any():  # random planes where the photometric pass judged nothing
+            rd, rn = np.empty((h, w)), np.empty((h, w, 3))
+            _init_kernel(rd, rn, np.linalg.inv(K), inv_near, inv_far, cfg.seed * 16 + 15)
+            depth[missing], normal[missing] = rd[missing], rn[missing]
+        depth = np.clip(depth, near, far)
+    for si, stage in enumerate(stages):
+        ref, srcs, kinv, A, b = _stage_maps(image, sources, K, K_src, R, t, h, w, hs, ws, stage.scale)
+        sh, sw = ref.shape
+        if geometric:
+            assert source_depths is not None
+            srcd = _nearest(np.nan_to_num(np.asarray(source_depths)), srcs.shape[1], srcs.shape[2])
+            # a source without a depth map (all 0) keeps its photometric vote, unpenalised
+            gw = np.where((srcd > 0).any(axis=(1, 2)), float(cfg.geom_weight), 0.0)
+            geo = (srcd, np.ascontiguousarray(np.linalg.inv(A)), gw, float(cfg.geom_max_px))
+        else:
+            geo = (np.zeros((s, 1, 1), np.float32), np.zeros((s, 3, 3)), np.zeros(s), 1.0)
         wts = np.empty((sh, sw, wdy.size), np.float32)
         stats = np.empty((sh, sw, 2), np.float32)
         _weights_kernel(ref, wdy, wdx, cfg.sigma_spatial, cfg.sigma_color, MIN_NCC_VAR, wts, stats)
@@ -659,14 +762,17 @@ def patch_match(
             depth, normal = _upsample_planes(depth, normal, sh, sw)
             perturb = cfg.fine_perturbation
         vcost, cost, nviews = np.empty((s, sh, sw)), np.empty((sh, sw)), np.zeros((sh, sw), np.int64)
-        _score_kernel(ref, srcs, A, b, kinv, wts, stats, wdy, wdx, depth, normal, cfg.fallback_k, vcost, cost, nviews)
+        _score_kernel(
+            ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, depth, normal, cfg.fallback_k, vcost, cost, nviews
+        )  # fmt: skip
+        key = cfg.seed * 16 + si + (8 if geometric else 0)
         for it in range(stage.iterations):
             good = cfg.good_threshold * math.exp(-(it * it) / 90.0)
             for colour in (0, 1):
                 _pass_kernel(
-                    ref, srcs, A, b, kinv, wts, stats, wdy, wdx, rdy, rdx, rcount,
+                    ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, rdy, rdx, rcount,
                     depth, normal, vcost, cost, nviews,
-                    colour, it, cfg.seed * 16 + si, inv_near, inv_far, perturb,
+                    colour, it, key, inv_near, inv_far, perturb,
                     good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
                 )  # fmt: skip
             perturb *= 0.5
@@ -709,10 +815,26 @@ class PatchMatchPredictor:
         src_from_tgt: Tensor,
         depth_min: float,
         depth_max: float,
+        *,
+        source_depths: Tensor | None = None,
+        init: Prediction | None = None,
     ) -> Prediction:
-        """Shapes as :class:`~idnrefine.mvs.prediction.Predictor`; runs per batch item on the CPU."""
+        """Shapes as :class:`~idnrefine.mvs.prediction.Predictor`; runs per batch item on the CPU.
+
+        With ``source_depths (B, S, 1, H, W)`` (the sources' predictions, 0 = none) and ``init``
+        (the target's own photometric prediction): the geometric pass of :func:`patch_match`."""
         outs = []
         for i in range(image.shape[0]):
+            geo: dict = {}
+            if source_depths is not None:
+                assert init is not None
+                geo = {
+                    "source_depths": source_depths[i, :, 0].double().cpu().numpy(),
+                    "init": (
+                        init.depth[i, 0].double().cpu().numpy(),
+                        init.normal[i].permute(1, 2, 0).double().cpu().numpy(),
+                    ),
+                }
             gray = to_gray(image[i : i + 1].float().cpu())[0, 0].numpy() * 255.0
             src = to_gray(sources[i].float().cpu()).squeeze(1).numpy() * 255.0
             r = patch_match(
@@ -724,6 +846,7 @@ class PatchMatchPredictor:
                 depth_min,
                 depth_max,
                 self.config,
+                **geo,
             )
             outs.append(r)
         dev = image.device

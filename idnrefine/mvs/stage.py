@@ -18,6 +18,7 @@ import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 
@@ -83,6 +84,57 @@ def predict_view(
         "normal": p.normal[0].permute(1, 2, 0).cpu().numpy(),
         "confidence": p.confidence[0, 0].cpu().numpy(),
         "confidence_normal": p.confidence_normal[0, 0].cpu().numpy(),
+    }
+
+
+def supports_geometric(predictor: Predictor) -> bool:
+    """Whether ``predictor`` has a geometric pass (PatchMatch: ``source_depths=``, ``init=``)."""
+    return getattr(predictor, "name", "") == "patchmatch"
+
+
+def geometric_view(
+    target: View,
+    sources: Sequence[View],
+    predictor: Predictor,
+    depth_range: tuple[float, float],
+    initial: dict[str, np.ndarray],
+    source_initial: Sequence[dict[str, np.ndarray] | None],
+    *,
+    device: str | torch.device = "cpu",
+) -> dict[str, np.ndarray]:
+    """The geometric pass of one target (COLMAP's ``geom_consistency``): its photometric prediction
+    ``initial`` refined with each source's cost plus the reprojection error through that source's
+    own prediction (``source_initial``, None: the source has none and votes photometrically).
+
+    Returns:
+        the same maps as :func:`predict_view`.
+    """
+    if not supports_geometric(predictor):
+        raise IdnError(f"the {getattr(predictor, 'name', '?')} predictor has no geometric pass")
+    img, src, K, Ks, T = view_tensors(target, sources, device)
+    h, w = target.height, target.width
+    depths = []
+    for got in source_initial:
+        d = np.zeros((h, w), np.float32) if got is None else np.asarray(got["depth"], np.float32)
+        if d.shape != (h, w):  # the sources' images were resized to the target's size
+            d = np.asarray(cv2.resize(d, (w, h), interpolation=cv2.INTER_NEAREST), np.float32)
+        depths.append(torch.from_numpy(np.nan_to_num(d)))
+    init = Prediction(
+        torch.from_numpy(np.asarray(initial["depth"], np.float32))[None, None].to(img.device),
+        torch.from_numpy(np.asarray(initial["normal"], np.float32)).permute(2, 0, 1)[None].to(img.device),
+        torch.from_numpy(np.asarray(initial["confidence"], np.float32))[None, None].to(img.device),
+        torch.from_numpy(np.asarray(initial["confidence_normal"], np.float32))[None, None].to(img.device),
+    )
+    with torch.no_grad():
+        out: Prediction = predictor(  # type: ignore[call-arg]
+            img, src, K, Ks, T, float(depth_range[0]), float(depth_range[1]),
+            source_depths=torch.stack(depths)[None, :, None].to(img.device), init=init,
+        )  # fmt: skip
+    return {
+        "depth": out.depth[0, 0].cpu().numpy(),
+        "normal": out.normal[0].permute(1, 2, 0).cpu().numpy(),
+        "confidence": out.confidence[0, 0].cpu().numpy(),
+        "confidence_normal": out.confidence_normal[0, 0].cpu().numpy(),
     }
 
 
