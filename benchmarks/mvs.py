@@ -13,6 +13,7 @@ chosen on; ``--frames 16`` there is the tuning set of docs/mvs.md).
                              [--near-margin 2] [--far-margin 1.25] [--range-percentile 2] [--range-verify-px 2]
                              [--range-views 2] [--coarse-planes 64]
                              [--predictors planesweep,patchmatch] [--pm-sources N] [--pm key=value,...] [--bar]
+                             [--no-geometric | --geometric TAG [--geometric-targets-only]]
 
 The last switches reproduce the experiments of docs/mvs.md (defaults: the shipped settings).
 
@@ -88,7 +89,7 @@ def evaluate(predictor, scene, targets, num_sources: int, iterations: int,
             np.savez(f, seconds=t_pred[-1], **initial[name])
     final = {v.name: initial[v.name] for v in targets}
     checked = initial  # the maps of the consistency views
-    if geometric:  # the targets' geometric pass; their consistency views keep their photometric maps
+    if geometric:  # the geometric pass: of every predicted view, or (not geometric_sources) the targets only
         t_geo = []
         passed = [by[n] for n in plan.sources] if geometric_sources else targets
         if geometric_sources:
@@ -147,11 +148,13 @@ def main() -> None:
                     help="held-back: the last quarter (the reported figure); tuning: the first three quarters")
     ap.add_argument("--names", default="", help="comma-separated frame numbers as targets instead of --frames")
     ap.add_argument("--consistency-views", type=int, default=CONSISTENCY_VIEWS)
-    ap.add_argument("--geometric", default="", help="PatchMatch's geometric pass on the targets, tagged by this "
-                    "name in --cache (its config from --pm's geom_* keys); '': none")
-    ap.add_argument("--geometric-sources", action="store_true",
-                    help="with --geometric: every predicted view gets the pass, and targets are checked "
-                    "against their consistency views' geometric maps")
+    ap.add_argument("--geometric", default="shipped" if MvsOptions().geometric else "",
+                    help="PatchMatch's geometric pass (as idnrefine mvs: every predicted view, targets checked "
+                    "against their neighbours' passes), tagged by this name in --cache (its config from --pm's "
+                    "geom_* keys)")
+    ap.add_argument("--no-geometric", action="store_true", help="PatchMatch without its geometric pass")
+    ap.add_argument("--geometric-targets-only", action="store_true",
+                    help="the pass on the targets only, checked against their neighbours' photometric maps")
     ap.add_argument("--cut", type=float, default=MIN_CONFIDENCE, help="hybrid confidence cut")
     ap.add_argument("--tau", type=float, default=MVS_TAU, help="relative tolerance of the consistency check")
     ap.add_argument("--near-margin", type=float, default=depth_range.NEAR_MARGIN)
@@ -163,6 +166,8 @@ def main() -> None:
                     help="views the range is triangulated from")
     ap.add_argument("--coarse-planes", type=int, default=None, help="planes of the plane sweep's first stage")
     args = ap.parse_args()
+    if args.no_geometric:
+        args.geometric = ""
     torch.set_num_threads(args.threads)
     depth_range.NEAR_MARGIN, depth_range.FAR_MARGIN = args.near_margin, args.far_margin
     depth_range.RANGE_PERCENTILE = args.range_percentile
@@ -201,7 +206,9 @@ def main() -> None:
     if "planesweep" in wanted:
         predictors.append(("plane sweep (built-in)", PlaneSweepPredictor(cfg), args.sources))
     if "patchmatch" in wanted:
-        predictors.append(("patchmatch (numba)", PatchMatchPredictor(pm_cfg), args.pm_sources or args.sources))
+        # with --geometric the photometric pass runs the schedule that leaves full size to the pass
+        predictors.append(("patchmatch (numba)", PatchMatchPredictor(pm_cfg, geometric=bool(args.geometric)),
+                           args.pm_sources or args.sources))
     if args.weights:
         predictors.append((f"network ({Path(args.weights).name})", load_predictor(args.weights), args.sources))
     h, w = targets[0].height, targets[0].width
@@ -210,11 +217,12 @@ def main() -> None:
     print("| predictor | sources | stage | " + " | ".join(KEYS) + " | s/view | s/MP | s/MP/source |")
     print("|" + "---|" * (len(KEYS) + 6))
     for label, pred, nsrc in predictors:
-        cache = None if args.cache is None else Path(args.cache) / label.split()[0]
+        tag = label.split()[0] + ("-before-geom" if args.geometric and label.startswith("patchmatch") else "")
+        cache = None if args.cache is None else Path(args.cache) / tag
         a, f, b, tp, tr = evaluate(pred, scene, targets, nsrc, args.iterations, cache,
                                    args.consistency_views, args.cut, args.tau,
                                    args.geometric if label.startswith("patchmatch") else "",
-                                   args.geometric_sources)
+                                   not args.geometric_targets_only)
         mp = h * w / 1e6
         cost = f" | {tp / mp:.1f} | {tp / mp / nsrc:.2f} |"
         row = lambda m: " | ".join(f"{m[k]:.3f}" for k in KEYS)  # noqa: E731

@@ -416,7 +416,7 @@ def _run_summary(s: dict, out: str) -> None:
         geometric = s.get("seconds_geometric_per_view")
         timing = (
             (f", {predict:.1f} s/view prediction" if predict else "")
-            + (f", {geometric:.1f} s/target geometric pass" if geometric else "")
+            + (f", {geometric:.1f} s/view geometric pass" if geometric else "")
             + (f", {per_view:.2f} s/view refinement" if per_view else "")
         )
         click.echo(

@@ -97,6 +97,31 @@ def test_mvs_synthetic_end_to_end_eval_fuse_resume(synthetic_folder, tmp_path):
     assert r.exit_code == 2 and "mvs.resolved" in r.stderr and "--overwrite" in r.stderr, r.stderr
 
 
+def test_mvs_workers_give_the_serial_runs_predictions_and_geometric_passes(synthetic_folder, tmp_path):
+    """Two worker processes: every planned view's prediction and geometric pass (the pass's jobs
+    read their neighbours' predictions from the workspace, written by other workers) equal the
+    serial run's bit for bit; a view redone on resume redoes its missing pass, and no other."""
+    args = ["mvs", str(synthetic_folder), "--matching-views", "2", "--device", "cpu", "--iterations", "2"]
+    _run([*args, "-o", str(tmp_path / "serial")])
+    _run([*args, "-o", str(tmp_path / "workers"), "--workers", "2"])
+    a, b = WorkspaceLayout(tmp_path / "serial"), WorkspaceLayout(tmp_path / "workers")
+    names = sorted(p.stem for p in (tmp_path / "serial" / "mvs" / "geometric").iterdir())
+    assert len(names) == 4
+    for n in names:
+        for kind in ("initial", "geometric"):
+            assert np.array_equal(a.load_prediction(n, kind)["depth"], b.load_prediction(n, kind)["depth"]), (n, kind)
+    gone = a.prediction_path(names[0], "geometric")
+    kept = a.prediction_path(names[1], "geometric")
+    gone.unlink()
+    a.preview_path(names[0]).unlink()  # the view is not done any more: it is refined again
+    before = kept.stat().st_mtime_ns
+    r = _run([*args, "-o", str(tmp_path / "serial"), "--images", names[0]])
+    assert "(1 refined" in r.output
+    assert gone.is_file() and kept.stat().st_mtime_ns == before
+    assert np.array_equal(a.load_prediction(names[0], "geometric")["depth"],
+                          b.load_prediction(names[0], "geometric")["depth"])
+
+
 @pytest.mark.slow
 @pytest.mark.realdata
 def test_mvs_hololens_frames(hololens, tmp_path):

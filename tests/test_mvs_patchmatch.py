@@ -104,6 +104,12 @@ def test_predictor_and_options_select_patchmatch(synthetic_plane_scene):
     assert predictor_name(MvsOptions(predictor="patchmatch")) == "patchmatch"
     assert load_predictor(MvsOptions(predictor="patchmatch")).name == "patchmatch"
     assert load_predictor("patchmatch").name == "patchmatch"
+    # the geometric pass (default) takes over the full-size photometric iteration
+    pm = load_predictor(MvsOptions())
+    assert pm.geometric and tuple(pm._photometric.stages) == tuple(pm.config.stages_before_geom)
+    assert not load_predictor(MvsOptions(geometric=False)).geometric
+    with pytest.raises(IdnError, match="geometric"):
+        MvsOptions(geometric="yes").check()  # type: ignore[arg-type]
     with pytest.raises(IdnError, match="--weights"):
         MvsOptions(predictor="patchmatch", weights="x.pt").check()
     with pytest.raises(IdnError, match="window"):

@@ -32,6 +32,8 @@ view every pixel carries a plane hypothesis: a depth and a camera-frame normal.
    ``geom_weight * min(e, geom_max_px)``, ``e`` the forward-backward reprojection error in pixels
    through the source's own depth map (``patch_match(..., source_depths=, init=)``). The hybrid
    confidence of ``idnrefine.refine`` then checks the targets against their neighbours' passes.
+   When the pass follows (``PatchMatchPredictor(geometric=True)``, what ``idnrefine mvs`` runs),
+   the photometric pass stops after its half-size stage: the pass is the full-size iteration.
 
 The kernels are ``@njit(parallel=True, fastmath=True, cache=True)``, ``prange`` over the rows of
 one checkerboard colour; random numbers are a hash of (seed, stage, iteration, pixel, draw), so a
@@ -40,6 +42,7 @@ run is deterministic whatever the thread count. No torch path for CUDA yet.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -129,11 +132,18 @@ class PatchMatchConfig:
         fitted_normals: take normals from the depth by plane fitting (as the plane sweep) instead
             of PatchMatch's own planes.
         seed: of the hashed random numbers.
+        stages_before_geom: the photometric schedule when the geometric pass follows
+            (:class:`PatchMatchPredictor` ``geometric=True``): ``stages`` without its full-size
+            iteration, which the geometric pass takes over. 12 tuning frames of the bar, Abs Rel /
+            δ1 after the solver, every predicted view passed: 0.051 / 0.965 against 0.049 / 0.966
+            after the full schedule, at 0.93-1.01x the photometric schedule's time per 640x480
+            view (4 sources; the full schedule + the pass: ~1.54x). Without the pass the half-size
+            stage alone gives 0.055 / 0.958 (the full schedule 0.054 / 0.958).
         geom_stages: the geometric pass's schedule (``patch_match(..., source_depths=)``; it starts
             from the photometric planes, so its stages refine: ``fine_perturbation``). One
-            iteration at full size: 12 tuning frames of the bar, Abs Rel / δ1 after the solver
-            (targets only, weight 0.3) 0.051 / 0.962; 2 iterations 0.053 / 0.960 at 2.2x the time;
-            2 at half size + 1 at full 0.053 / 0.961 (photometric only: 0.054 / 0.958).
+            iteration at full size: the same frames after the full schedule (targets only, weight
+            0.3) 0.051 / 0.962; 2 iterations 0.053 / 0.960 at 2.2x the time; 2 at half size + 1 at
+            full 0.053 / 0.961 (photometric only: 0.054 / 0.958).
         geom_weight: weight of the reprojection error in each source's cost (COLMAP's
             ``geom_consistency_regularizer``: 0.3; ACMM 0.2). 0.5: the same frames with every
             predicted view passed, 0.049 / 0.966 (0.3: 0.050 / 0.965; targets only: 0.2 0.055 /
@@ -164,13 +174,14 @@ class PatchMatchConfig:
     min_views: int = 2
     fitted_normals: bool = False
     seed: int = 0
+    stages_before_geom: Sequence[PatchMatchStage] = (PatchMatchStage(0.5, 4),)
     geom_stages: Sequence[PatchMatchStage] = (PatchMatchStage(1.0, 1),)
     geom_weight: float = 0.5
     geom_max_px: float = 3.0
 
     def check(self) -> PatchMatchConfig:
         """IdnError naming the first parameter out of its range."""
-        for name in ("stages", "geom_stages"):
+        for name in ("stages", "stages_before_geom", "geom_stages"):
             st = getattr(self, name)
             if not st or any(s.scale <= 0 or s.scale > 1 or s.iterations < 1 for s in st):
                 raise IdnError(f"patchmatch {name} need 0 < scale <= 1 and iterations >= 1, got {st!r}")
@@ -798,12 +809,21 @@ def patch_match(
 
 
 class PatchMatchPredictor:
-    """:func:`patch_match` as a :class:`~idnrefine.mvs.prediction.Predictor` (CPU, numba)."""
+    """:func:`patch_match` as a :class:`~idnrefine.mvs.prediction.Predictor` (CPU, numba).
+
+    ``geometric``: a geometric pass will follow every prediction (``MvsOptions.geometric``), so the
+    photometric pass runs ``config.stages_before_geom`` instead of ``config.stages``."""
 
     name = "patchmatch"
 
-    def __init__(self, config: PatchMatchConfig | None = None) -> None:
+    def __init__(self, config: PatchMatchConfig | None = None, *, geometric: bool = False) -> None:
         self.config = (config or PatchMatchConfig()).check()
+        self.geometric = bool(geometric)
+        self._photometric = (
+            dataclasses.replace(self.config, stages=tuple(self.config.stages_before_geom))
+            if self.geometric
+            else self.config
+        )
 
     @torch.no_grad()
     def __call__(
@@ -845,7 +865,7 @@ class PatchMatchPredictor:
                 src_from_tgt[i].double().cpu().numpy(),
                 depth_min,
                 depth_max,
-                self.config,
+                self.config if geo else self._photometric,
                 **geo,
             )
             outs.append(r)

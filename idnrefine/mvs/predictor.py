@@ -67,7 +67,7 @@ def load_predictor(
     if name == "patchmatch":
         from idnrefine.mvs.patchmatch import PatchMatchPredictor  # numba kernels: loaded only when used
 
-        return PatchMatchPredictor()
+        return PatchMatchPredictor(geometric=options.geometric)
     from idnrefine.mvs.network import NetworkPredictor
 
     assert weights is not None  # _resolve names the network only with a checkpoint
