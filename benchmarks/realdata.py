@@ -758,19 +758,32 @@ def run_cli(args: list[str], log: Path) -> float:
     return time.time() - t0
 
 
+def package_fingerprint() -> str:
+    """A hash of the package's source (``idnrefine/**/*.py``): a cached CLI run of other code is redone."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for f in sorted((ROOT / "idnrefine").rglob("*.py")):
+        h.update(str(f.relative_to(ROOT)).encode())
+        h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
 def cached_run(out: Path, args: list[str], refs: list[str], rebuild: bool) -> dict:
-    """The CLI's run into ``out``, reused when a finished run of the same command is there."""
+    """The CLI's run into ``out``, reused when a finished run of the same command and the same
+    package source (:func:`package_fingerprint`) is there."""
     record = out.parent / f"{out.name}.run.json"
+    code = package_fingerprint()
     if not rebuild and record.is_file() and out.is_dir():
         rec = json.loads(record.read_text())
-        if rec.get("args") == args:
+        if rec.get("args") == args and rec.get("code") == code:
             return {**rec, "cached": True}
     if out.exists():
         shutil.rmtree(out)
     out.parent.mkdir(parents=True, exist_ok=True)  # (f)'s f/mvs is its case folder's first file
     seconds = run_cli(args, out.parent / f"{out.name}.log")
     summary = json.loads((out / "summary.json").read_text()) if (out / "summary.json").is_file() else {}
-    rec = {"args": args, "seconds": seconds, "seconds_per_view": seconds / len(refs),
+    rec = {"args": args, "code": code, "seconds": seconds, "seconds_per_view": seconds / len(refs),
            "summary_seconds_per_view": summary.get("seconds_per_view"),
            "summary_seconds_predict_per_view": summary.get("seconds_predict_per_view")}
     record.write_text(json.dumps(rec, indent=1))

@@ -187,3 +187,25 @@ def test_case_f_builder_writes_the_mvsnet_layout_its_reader_rescales(hololens, t
     assert votes[ok].mean() > 0.15
     kept = rd.probability_filter(v, votes, 1)
     assert (kept[: 40 // 4] == 0).all() and (kept > 0).sum() > 0.2 * ok.sum()
+
+
+def test_a_cached_cli_run_is_reused_only_for_the_same_command_and_package_source(tmp_path, monkeypatch):
+    """A run of other code is not reused (a change of default, e.g. PatchMatch's geometric pass,
+    once came back as the earlier code's cached figures because only the arguments were compared)."""
+    calls = []
+
+    def fake_cli(args, log):
+        calls.append(list(args))
+        (tmp_path / "out").mkdir(exist_ok=True)
+        return 1.0
+
+    monkeypatch.setattr(rd, "run_cli", fake_cli)
+    code = rd.package_fingerprint()
+    assert code == rd.package_fingerprint() and len(code) == 16
+    out = tmp_path / "out"
+    assert rd.cached_run(out, ["mvs", "x"], ["a"], False)["cached"] is False
+    assert rd.cached_run(out, ["mvs", "x"], ["a"], False)["cached"] is True
+    assert rd.cached_run(out, ["mvs", "y"], ["a"], False)["cached"] is False  # other arguments
+    monkeypatch.setattr(rd, "package_fingerprint", lambda: "other code")
+    assert rd.cached_run(out, ["mvs", "y"], ["a"], False)["cached"] is False  # other code
+    assert len(calls) == 3
