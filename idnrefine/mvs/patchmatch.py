@@ -147,7 +147,8 @@ class PatchMatchConfig:
         geom_weight: weight of the reprojection error in each source's cost (COLMAP's
             ``geom_consistency_regularizer``: 0.3; ACMM 0.2). 0.5: the same frames with every
             predicted view passed, 0.049 / 0.966 (0.3: 0.050 / 0.965; targets only: 0.2 0.055 /
-            0.957, 0.3 0.051 / 0.962, 0.5 0.051 / 0.963).
+            0.957, 0.3 0.051 / 0.962, 0.5 0.051 / 0.963); after ``stages_before_geom`` (the
+            default) 0.5 gives 0.051 / 0.965, 0.3 and 0.8 0.052 / 0.963.
         geom_max_px: the reprojection error is clipped here (COLMAP's ``geom_consistency_max_cost``:
             3; 5 measured the same, 0.051 / 0.962).
     """
