@@ -635,7 +635,7 @@ def demo_cmd(out, seed, device):
     "--geometric/--no-geometric",
     default=_MVS.geometric,
     show_default=True,
-    help="PatchMatch's geometric pass: refine each target once more against its sources' depth maps.",
+    help="PatchMatch's geometric pass: refine every planned view once more against its sources' depth maps.",
 )
 @click.option(
     "--depth-range",

@@ -319,12 +319,13 @@ def compute_view(
     if job.source.command == "mvs":
         layout = WorkspaceLayout(job.out)
 
+        kind = "geometric" if job.geometric else "initial"
+        given = geometric if job.geometric else predictions
+
         def pred(name: str) -> dict[str, np.ndarray] | None:
-            cached = geometric if job.geometric else predictions
-            got = cached.get(name) if cached is not None else None
+            got = given.get(name) if given is not None else None
             return got if got is not None else layout.load_prediction(name, kind)
 
-        kind = "geometric" if job.geometric else "initial"
         target = _predicted(target, pred(job.name), job.out)
         sources = [_predicted(s, pred(s.name), job.out) for s in sources]
         d0 = np.asarray(target.depth)
@@ -628,6 +629,46 @@ def run_views(
     return summary
 
 
+def _predict_jobs(
+    jobs: Sequence[PredictJob],
+    stage: str,
+    o: RunOptions,
+    say: Progress,
+    scene: Scene,
+    predictor: Any,
+    predictor_obj: Any,
+) -> list[float]:
+    """Run ``mvs`` prediction (or geometric-pass) jobs, in workers or here; their seconds."""
+    key = "seconds_geometric" if stage == "geometric" else "seconds_predict"
+    seconds: list[float] = []
+    say(stage, 0, len(jobs))
+    if jobs and predictor is None and (o.workers > 1 or o.scheduler is not None):  # each worker loads its own
+        done: list[str] = []
+
+        def finished(name: str, stats: dict) -> None:
+            done.append(name)
+            seconds.append(stats[key])
+            say(stage, len(done), len(jobs))
+
+        _run_jobs(jobs, o, finished)
+    else:
+        for i, j in enumerate(jobs):
+            say(stage, i, len(jobs))
+            seconds.append(predict_job(j, scene, predictor_obj)[key])
+    say(stage, len(jobs), len(jobs))
+    return seconds
+
+
+def _cached_after(
+    have: dict[str, dict[str, np.ndarray] | None], redone: Sequence[str], ow: Any, kind: str
+) -> dict[str, dict[str, np.ndarray]]:
+    """The predictions of ``kind`` once ``redone`` were computed: those read back, the rest as
+    read before (each file is read once)."""
+    new = set(redone)
+    got = {n: ow.load_prediction(n, kind) if n in new else p for n, p in have.items()}
+    return {n: p for n, p in got.items() if p is not None}
+
+
 def _run_locked(
     src: RunInput,
     ow: Any,
@@ -699,62 +740,31 @@ def _run_locked(
     predictor_name = None
     if is_mvs:
         assert m is not None
-        need = [n for n in plan.sources if o.overwrite or ow.load_prediction(n) is None]
-        pjobs = [
-            PredictJob(src, str(out), n, tuple(plan.sources[n]), tuple(plan.ranges[n]["range"]), o, m) for n in need
-        ]
-        say("predict", 0, len(pjobs))
-        if pjobs and predictor is None and (o.workers > 1 or o.scheduler is not None):  # each worker loads its own
-            done_p: list[str] = []
+        from idnrefine.mvs.stage import supports_geometric
 
-            def predicted(name: str, stats: dict) -> None:
-                done_p.append(name)
-                seconds_predict.append(stats["seconds_predict"])
-                say("predict", len(done_p), len(pjobs))
+        def cached(kind: str) -> dict[str, dict[str, np.ndarray] | None]:
+            return {n: None if o.overwrite else ow.load_prediction(n, kind) for n in plan.sources}
 
-            _run_jobs(pjobs, o, predicted)
-        elif pjobs:
-            for i, j in enumerate(pjobs):
-                say("predict", i, len(pjobs))
-                seconds_predict.append(predict_job(j, scene, predictor_obj)["seconds_predict"])
-        say("predict", len(pjobs), len(pjobs))
-        for n in plan.sources:
-            got = ow.load_prediction(n)
-            if got is not None:
-                predictions[n] = got
+        def ranged(n: str) -> tuple[float, float]:
+            lo, hi = plan.ranges[n]["range"]
+            return (float(lo), float(hi))
+
+        have = cached("initial")
+        need = [n for n, got in have.items() if got is None]
+        pjobs = [PredictJob(src, str(out), n, tuple(plan.sources[n]), ranged(n), o, m) for n in need]
+        seconds_predict += _predict_jobs(pjobs, "predict", o, say, scene, predictor, predictor_obj)
+        predictions.update(_cached_after(have, need, ow, "initial"))
         predictor_name = manifest["options"]["mvs"]["resolved"]  # run_views resolved it for the identity
-        geometric_on = m.geometric and predictor_name == "patchmatch"
+        geometric_on = m.geometric and supports_geometric(predictor_name)
         if geometric_on:
             # every predicted view gets the pass (a target is checked against its neighbours'
             # passes); one whose own or a source's prediction is new in this run is redone
             fresh = set(need)
-            gjobs = [
-                PredictJob(src, str(out), n, tuple(srcs), tuple(plan.ranges[n]["range"]), o, m, True)
-                for n, srcs in plan.sources.items()
-                if o.overwrite
-                or n in fresh
-                or any(x in fresh for x in srcs)
-                or ow.load_prediction(n, "geometric") is None
-            ]
-            say("geometric", 0, len(gjobs))
-            if gjobs and predictor is None and (o.workers > 1 or o.scheduler is not None):
-                done_g: list[str] = []
-
-                def passed(name: str, stats: dict) -> None:
-                    done_g.append(name)
-                    seconds_geometric.append(stats["seconds_geometric"])
-                    say("geometric", len(done_g), len(gjobs))
-
-                _run_jobs(gjobs, o, passed)
-            else:
-                for i, j in enumerate(gjobs):
-                    say("geometric", i, len(gjobs))
-                    seconds_geometric.append(predict_job(j, scene, predictor_obj)["seconds_geometric"])
-            say("geometric", len(gjobs), len(gjobs))
-            for n in plan.sources:
-                got = ow.load_prediction(n, "geometric")
-                if got is not None:
-                    geometric[n] = got
+            have = cached("geometric")
+            redo = [n for n, srcs in plan.sources.items() if have[n] is None or n in fresh or fresh & set(srcs)]
+            gjobs = [PredictJob(src, str(out), n, tuple(plan.sources[n]), ranged(n), o, m, True) for n in redo]
+            seconds_geometric += _predict_jobs(gjobs, "geometric", o, say, scene, predictor, predictor_obj)
+            geometric.update(_cached_after(have, redo, ow, "geometric"))
 
     # the PNG scale: the workspace's own on resume, else from this run's (plausible) input depths
     depth_scale = None if o.overwrite else ow.read_depth_scale()

@@ -16,7 +16,7 @@
       previews/NAME.png                    strip: image | input depth | depth | normal | confidence
       previews/NAME.{depth,normal,confidence}.png
       mvs/initial/NAME.npz                 ``idnrefine mvs``: the predictor's maps (resume cache)
-      mvs/geometric/NAME.npz               ... a target's geometric pass (``MvsOptions.geometric``)
+      mvs/geometric/NAME.npz               ... its geometric pass (``MvsOptions.geometric``)
       summary.json                         docs/formats.md: one schema for ``colmap`` and ``mvs``
 
 :class:`WorkspaceLayout` names every one of these paths and reads back what the workspace itself
@@ -73,7 +73,7 @@ MANIFEST = "manifest.json"
 #: held (flock) while a run writes the workspace
 LOCK = ".idnrefine.lock"
 _KIND_SUFFIX = {"png": ".png", "exr": ".exr", "npy": ".npy", "pfm": ".pfm"}
-#: cached ``mvs`` predictions: the predictor's own (every planned view), a target's geometric pass
+#: cached ``mvs`` predictions of every planned view: the predictor's own, and its geometric pass
 PREDICTION_KINDS = ("initial", "geometric")
 
 
@@ -198,7 +198,7 @@ class WorkspaceLayout:
         return self.root / LOCK
 
     def prediction_path(self, name: str, kind: str = "initial") -> Path:
-        """``initial``: the predictor's maps; ``geometric``: a target's geometric pass."""
+        """``initial``: the predictor's maps; ``geometric``: the view's geometric pass of them."""
         if kind not in PREDICTION_KINDS:
             raise ValueError(f"prediction kind must be one of {PREDICTION_KINDS}, got {kind!r}")
         return self._at("mvs", kind, f"{name}.npz")

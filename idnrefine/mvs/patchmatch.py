@@ -665,11 +665,15 @@ def _scaled_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     return S @ K
 
 
+def _nearest_index(n_in: int, n_out: int) -> np.ndarray:
+    """Source index of each of ``n_out`` pixels resampled by nearest neighbour from ``n_in``."""
+    return np.minimum((np.arange(n_out) + 0.5) * n_in / n_out, n_in - 1).astype(np.int64)
+
+
 def _upsample_planes(depth: np.ndarray, normal: np.ndarray, h: int, w: int) -> tuple[np.ndarray, np.ndarray]:
     """Nearest-neighbour upsampling of planes ``(h0, w0)``, ``(h0, w0, 3)`` to ``(h, w)`` (a plane
     keeps its identity; the next stage's refinement smooths the blocks)."""
-    ys = np.minimum((np.arange(h) + 0.5) * depth.shape[0] / h, depth.shape[0] - 1).astype(np.int64)
-    xs = np.minimum((np.arange(w) + 0.5) * depth.shape[1] / w, depth.shape[1] - 1).astype(np.int64)
+    ys, xs = _nearest_index(depth.shape[0], h), _nearest_index(depth.shape[1], w)
     return np.ascontiguousarray(depth[ys][:, xs]), np.ascontiguousarray(normal[ys][:, xs])
 
 
@@ -690,8 +694,7 @@ def _stage_maps(image, sources, K, K_src, R, t, h, w, hs, ws, scale):
 
 def _nearest(maps: np.ndarray, h: int, w: int) -> np.ndarray:
     """``(S, H0, W0)`` depth maps to ``(S, h, w)`` by nearest neighbour (depths are not averaged)."""
-    ys = np.minimum((np.arange(h) + 0.5) * maps.shape[1] / h, maps.shape[1] - 1).astype(np.int64)
-    xs = np.minimum((np.arange(w) + 0.5) * maps.shape[2] / w, maps.shape[2] - 1).astype(np.int64)
+    ys, xs = _nearest_index(maps.shape[1], h), _nearest_index(maps.shape[2], w)
     return np.ascontiguousarray(maps[:, ys][:, :, xs], dtype=np.float32)
 
 

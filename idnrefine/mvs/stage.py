@@ -79,6 +79,16 @@ def predict_view(
     img, src, K, Ks, T = view_tensors(target, sources, device)
     with torch.no_grad():
         p: Prediction = predictor(img, src, K, Ks, T, float(depth_range[0]), float(depth_range[1]))
+    return prediction_maps(p)
+
+
+#: predictors (by name) with a geometric pass (PatchMatch: ``source_depths=``, ``init=``)
+GEOMETRIC_PREDICTORS = ("patchmatch",)
+
+
+def prediction_maps(p: Prediction) -> dict[str, np.ndarray]:
+    """A batch-of-one :class:`Prediction` as numpy ``depth (H,W)``, ``normal (H,W,3)``,
+    ``confidence (H,W)``, ``confidence_normal (H,W)``."""
     return {
         "depth": p.depth[0, 0].cpu().numpy(),
         "normal": p.normal[0].permute(1, 2, 0).cpu().numpy(),
@@ -87,9 +97,10 @@ def predict_view(
     }
 
 
-def supports_geometric(predictor: Predictor) -> bool:
-    """Whether ``predictor`` has a geometric pass (PatchMatch: ``source_depths=``, ``init=``)."""
-    return getattr(predictor, "name", "") == "patchmatch"
+def supports_geometric(predictor: Predictor | str) -> bool:
+    """Whether ``predictor`` (or a predictor's name) has a geometric pass."""
+    name = predictor if isinstance(predictor, str) else getattr(predictor, "name", "")
+    return name in GEOMETRIC_PREDICTORS
 
 
 def geometric_view(
@@ -130,12 +141,7 @@ def geometric_view(
             img, src, K, Ks, T, float(depth_range[0]), float(depth_range[1]),
             source_depths=torch.stack(depths)[None, :, None].to(img.device), init=init,
         )  # fmt: skip
-    return {
-        "depth": out.depth[0, 0].cpu().numpy(),
-        "normal": out.normal[0].permute(1, 2, 0).cpu().numpy(),
-        "confidence": out.confidence[0, 0].cpu().numpy(),
-        "confidence_normal": out.confidence_normal[0, 0].cpu().numpy(),
-    }
+    return prediction_maps(out)
 
 
 def prediction_view(target: View, initial: dict[str, np.ndarray]) -> View:
