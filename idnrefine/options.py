@@ -371,7 +371,8 @@ class MvsOptions:
             (``idnrefine.mvs.depth_range``).
         plan_from: ``poses`` (default): every view's depth range is triangulated from SIFT matches
             with its nearest similar views under the known poses, and its matching views are
-            chosen by frustum overlap and baseline (``mvs.views``), whatever the input;
+            chosen by frustum overlap and baseline, and for covering the view's frustum
+            (``mvs.views.select_sources``), whatever the input;
             ``points``: a COLMAP model's sparse points give the range (2nd-98th percentile of the
             view's points) and pick the matching views by shared points with a triangulation
             angle, as COLMAP's ``patch_match_stereo`` does. Measured on hololens-000's tuning

@@ -131,6 +131,41 @@ def test_selector_prefers_a_useful_baseline(room):
     assert select_sources(t, cands, (2.0, 3.0, 5.0), num=1) == ["c1"]
 
 
+def test_the_selector_adds_a_partner_that_sees_what_the_best_ones_miss():
+    """A camera walking forward: every partner ahead misses the image's margins at near depth,
+    one behind sees them. The best scores are all ahead; once two partners see what a third one
+    ahead would, the coverage term picks the one behind instead."""
+    from idnrefine.mvs.views import _scores
+    from idnrefine.records import View
+
+    K = np.array([[300.0, 0, 160], [0, 300.0, 120], [0, 0, 1]])
+    img = np.zeros((240, 320, 3), np.uint8)
+
+    def cam(name, z, x):
+        T = np.eye(4)
+        T[0, 3], T[2, 3] = -x, -z
+        return View(name, img, K, T)
+
+    t = cam("t", 0.0, 0.0)
+    ahead = [cam(f"a{i}", z, x) for i, (z, x) in enumerate([(0.10, 0.10), (0.15, 0.12), (0.20, 0.14), (0.25, 0.16)])]
+    behind = cam("b", -0.2, 0.30)
+    views, depths = ahead + [behind], (0.6, 2.0, 6.0)
+    s, seen = _scores(t, views, depths, 12)
+    assert s[-1] < s[2]  # the one behind scores below the third one ahead...
+    assert seen[-1, 0].mean() > 0.6 > seen[2, 0].mean()  # ...but sees the near margins it misses
+    assert select_sources(t, views, depths, num=3, coverage=0.0) == ["a0", "a1", "a2"]
+    assert select_sources(t, views, depths, num=3) == ["a0", "a1", "b"]
+    # a candidate that scores nothing (the target itself) is never picked for what it sees
+    assert select_sources(t, [t, *views], depths, num=6) == ["a0", "a1", "b", "a2", "a3"]
+    # the first two picks are the best scores: nothing is seen twice before them
+    assert select_sources(t, views, depths, num=2) == ["a0", "a1"]
+    # sideways partners that all see the whole frustum: the best scores, as without the term
+    side = [cam(f"s{i}", 0.0, x) for i, x in enumerate((0.08, 0.1, 0.12, -0.1))]
+    far = (3.0, 4.0, 6.0)
+    assert select_sources(t, side, far, num=3) == select_sources(t, side, far, num=3, coverage=0.0)
+    assert select_sources(t, [], depths, num=3) == []
+
+
 def test_a_point_that_a_third_view_does_not_confirm_leaves_the_range(room):
     """``verified_depths``: exact points seen by two sources are kept, a mis-match (the right
     target pixel, a wrong depth along its ray: one pair's epipolar error) is not, and nor is a
