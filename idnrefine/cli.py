@@ -288,6 +288,14 @@ run_options = _compose(
         help="Solver iterations per pyramid level.",
     ),
     click.option(
+        "--fine-iterations",
+        type=int,
+        default=_RUN.solver.fine_iterations,
+        show_default=True,
+        help="Solver iterations at the finest level of a pyramid, which starts from the coarser "
+        "level's solution (sparse or holed input).",
+    ),
+    click.option(
         "--max-image-size",
         type=int,
         default=_RUN.max_image_size,
@@ -355,6 +363,7 @@ run_options = _compose(
 def _run_options(
     device: str,
     iterations: int,
+    fine_iterations: int | None,
     max_image_size: int | None,
     images: tuple[str, ...],
     every: int,
@@ -380,7 +389,7 @@ def _run_options(
         scheduler=scheduler,
         max_memory=_memory(max_memory, workers),
         depth_from=depth_from,
-        solver=dataclasses.replace(_RUN.solver, iterations=iterations),
+        solver=dataclasses.replace(_RUN.solver, iterations=iterations, fine_iterations=fine_iterations),
     ).check()
 
 

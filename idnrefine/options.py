@@ -124,6 +124,8 @@ class SolverOptions:
         mean: what the D-step's weighted mean averages: ``depth`` (the paper) or ``inverse``
             depth (a weighted harmonic mean: inverse depth is affine in the image along a plane;
             docs/solver.md).
+        fine_iterations: iterations of the finest level of a pyramid (it starts from the coarser
+            level's solution); None: ``iterations``. A one-level solve ignores it.
     """
 
     iterations: int = 10
@@ -140,6 +142,7 @@ class SolverOptions:
     propagation: str = "plane"
     full_slope_confidence: float = 1.0
     mean: str = "depth"
+    fine_iterations: int | None = None
 
     def check(self) -> SolverOptions:
         _at_least("iterations", self.iterations, 1)
@@ -157,6 +160,7 @@ class SolverOptions:
         _one_of("propagation", self.propagation, ("plane", "blend"))
         _within("full_slope_confidence", self.full_slope_confidence, 1e-6, 1.0)
         _one_of("mean", self.mean, ("depth", "inverse"))
+        _at_least("fine_iterations", self.fine_iterations, 1)
         return self
 
 
@@ -173,7 +177,12 @@ class SolverOptions:
 #: ``mean="inverse"`` (the D-step averages inverse depth, the plane's own mean) likewise, tuning split,
 #: Abs Rel depth -> inverse: SGBM filtered 0.117 -> 0.115, speckled 0.137 -> 0.136, SfM points
 #: 0.103 -> 0.098, mvs 0.196 -> 0.186, network-style 0.129 -> 0.126; the demo unchanged (0.0043).
-RUN_SOLVER = SolverOptions(anchor="initial", propagation="blend", mean="inverse")
+#: ``fine_iterations=3``: a pyramid's finest level starts from the coarser solution and barely moves
+#: (benchmarks/realdata.py, tuning split, cases a, b, d: Abs Rel and delta1 the same to 3 decimals
+#: for 1, 2, 3, 5 and 10 iterations there; median normal error 40.1 / 41.6 / 43.0 degrees with 10,
+#: 40.4 / 41.7 / 43.2 with 3, 40.7 / 41.9 / 43.7 with 1), and it was 0.15 s of a 640x480 view's
+#: 0.34 s solve (benchmarks/README.md, "The finest level's iterations").
+RUN_SOLVER = SolverOptions(anchor="initial", propagation="blend", mean="inverse", fine_iterations=3)
 
 
 # ---------------------------------------------------------------------------------- consistency

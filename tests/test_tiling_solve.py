@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from idnrefine.demo.planes import four_planes
+from idnrefine.errors import IdnError
 from idnrefine.solver import solve
 from idnrefine.solver.tiling import halo, plan, solve_tiled
 
@@ -68,3 +69,28 @@ def test_plan_fits_the_budget():
     assert p["core"] is not None and p["core"] >= 256
     assert (p["core"] + 2 * p["halo"]) ** 2 <= p["tile_pixels"]
     assert plan(300, 400, max_memory_bytes=4e9)["core"] is None  # small views are not tiled
+
+
+def test_fine_iterations_are_the_finest_levels_alone():
+    """``fine_iterations`` sets the finest level's iterations of a pyramid and no other level's:
+    a one-level solve ignores it, a pyramid's result changes with it, tiled as untiled."""
+    from idnrefine.options import SolverOptions
+    from idnrefine.solver.solve import level_iterations
+
+    opt = SolverOptions(iterations=4, fine_iterations=1)
+    assert [level_iterations(opt, lvl, 3) for lvl in (2, 1, 0)] == [4, 4, 1]
+    assert level_iterations(opt, 0, 1) == 4 and level_iterations(SolverOptions(), 0, 3) == 10
+    with pytest.raises(IdnError, match="fine-iterations"):
+        SolverOptions(fine_iterations=0).check()
+    image, K, d, n, conf, _ = _scene()
+    one = solve(d, n, image, K, conf, iterations=3, levels=1)
+    np.testing.assert_array_equal(solve(d, n, image, K, conf, iterations=3, levels=1, fine_iterations=1).depth, one.depth)
+    image, K, depth, _, _ = four_planes(256, f=256.0, seed=1)
+    keep = np.random.default_rng(1).random(depth.shape) < 0.01
+    sparse = np.where(keep, depth, 0).astype(np.float32)
+    c = keep.astype(np.float32)
+    ref = solve(sparse, None, image, K, c, iterations=3)
+    fine = solve(sparse, None, image, K, c, iterations=3, fine_iterations=1)
+    assert ref.levels > 1 and not np.array_equal(fine.depth, ref.depth)
+    tiled = solve_tiled(sparse, None, image, K, c, iterations=3, fine_iterations=1, tile=96)
+    np.testing.assert_allclose(tiled.depth, fine.depth, rtol=1e-5)

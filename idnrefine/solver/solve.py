@@ -264,6 +264,14 @@ def level_options(opt: SolverOptions, backend: str) -> dict[str, Any]:
     )
 
 
+def level_iterations(opt: SolverOptions, level: int, levels: int) -> int:
+    """Iterations of pyramid level ``level`` (0 = finest) of ``levels``: ``opt.fine_iterations``
+    at the finest level of a pyramid (it starts from the coarser solution), else ``opt.iterations``."""
+    if level == 0 and levels > 1 and opt.fine_iterations is not None:
+        return opt.fine_iterations
+    return opt.iterations
+
+
 def _initial_normals(
     depth: Tensor,
     conf_d: Tensor,
@@ -300,7 +308,7 @@ def solve_torch(
     opt = with_overrides(options, SolverOptions, overrides)
     if opt.anchor not in ("current", "initial"):
         raise ValueError(f"anchor must be 'current' or 'initial', got {opt.anchor!r}")
-    iterations, offsets, levels, reach = opt.iterations, tuple(opt.offsets), opt.levels, opt.reach
+    offsets, levels, reach = tuple(opt.offsets), opt.levels, opt.reach
     sigma_spatial, sigma_color, prior_weight = opt.sigma_spatial, opt.sigma_color, opt.prior_weight
     backend = resolve_backend(opt.backend, depth, normal, image, K, conf_depth, conf_normal)
     if depth.dim() != 4 or depth.shape[1] != 1:
@@ -375,7 +383,8 @@ def solve_torch(
         if prior is not None:
             d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight, backend, inplace=fused)
             prior = None
-        d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, affinity=aff, own=fused, **kw)
+        its = level_iterations(opt, lvl, n_levels)
+        d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=its, affinity=aff, own=fused, **kw)
         del aff
         prior = (d, n, cd, cn, img, k)
 

@@ -36,6 +36,7 @@ from idnrefine.solver.solve import (
     _initial_normals,
     _solve_level,
     batch_of_one,
+    level_iterations,
     level_options,
     numpy_result,
     resolve_backend,
@@ -215,19 +216,21 @@ def solve_tiled(
 
     hal = halo(iterations, offsets, False) + 2
     prior: tuple | None = None
-    for lvl in reversed(range(len(pyramid))):
+    n_levels = len(pyramid)
+    for lvl in reversed(range(n_levels)):
         level = pyramid[lvl]
         assert level is not None
         d, n, cd, cn, img, k = level
         pyramid[lvl] = None  # the level's inputs go once its result exists
         del level
         hh, ww = d.shape[-2:]
+        its = level_iterations(opt, lvl, n_levels)
         core = tile_size(tile_px, hal, hh, ww) if tile is None else (tile if max(hh, ww) > tile else None)
         if core is None:
             if prior is not None:
                 d, n, cd, cn = take_prior(d, n, cd, cn, img, k, prior, sigma_color, prior_weight, backend)
             # the affinity is recomputed inside the level: the same values solve_torch passes
-            d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=iterations, **kw)
+            d, n, cd, cn = _solve_level(d, n, cd, cn, img, k, iterations=its, **kw)
         else:
             out_d, out_n = torch.empty_like(d), torch.empty_like(n)
             out_cd, out_cn = torch.empty_like(cd), torch.empty_like(cn)
@@ -241,7 +244,7 @@ def solve_tiled(
                     c0, c1, e0, e1 = a0 // 2, (a1 + 1) // 2, b0 // 2, (b1 + 1) // 2
                     cp = tuple(_crop(t, c0, c1, e0, e1) for t in (pd, pn, pcd, pcn, pimg)) + (_shift_K(pk, e0, c0),)
                     td, tn, tcd, tcn = take_prior(td, tn, tcd, tcn, timg, kc, cp, sigma_color, prior_weight, backend)
-                rd, rn, rcd, rcn = _solve_level(td, tn, tcd, tcn, timg, kc, iterations=iterations, **kw)
+                rd, rn, rcd, rcn = _solve_level(td, tn, tcd, tcn, timg, kc, iterations=its, **kw)
                 sl = (..., slice(y0 - a0, y1 - a0), slice(x0 - b0, x1 - b0))
                 out_d[..., y0:y1, x0:x1] = rd[sl]
                 out_n[..., y0:y1, x0:x1] = rn[sl]
