@@ -78,6 +78,9 @@ def test_bad_options(workspace, tmp_path):
     _fails(["fuse", str(workspace), "-o", str(tmp_path / "m.obj")], [workspace], ".ply")
     _fails(["colmap", str(workspace), "-o", str(tmp_path / "o3"), "--formats", "png,tiff"], [workspace], "tiff")
     assert not (tmp_path / "o3").exists()
+    _fails(["colmap", str(workspace), "-o", str(tmp_path / "o4"), "--fine-iterations", "0"], [workspace],
+           "--fine-iterations must be at least 1")
+    assert not (tmp_path / "o4").exists()
 
 
 def test_debug_shows_traceback(tmp_path):
