@@ -34,6 +34,8 @@ SIGMA_ROTATION = 15.0
 #: camera moving forward all lie ahead and none sees the image's margins, where the depth then
 #: comes from nothing (see docs/mvs.md, "Source selection for coverage")
 COVERAGE_WEIGHT, COVERAGE_NEED = 1.0, 2
+#: frustum samples per side (a samples x samples grid of rays at each of the three depths)
+FRUSTUM_SAMPLES = 12
 
 
 def _frustum_seen(
@@ -62,7 +64,7 @@ def _frustum_seen(
 
 
 def pair_scores(
-    target: View, candidates: list[View], depths: tuple[float, float, float], samples: int = 12
+    target: View, candidates: list[View], depths: tuple[float, float, float], samples: int = FRUSTUM_SAMPLES
 ) -> np.ndarray:
     """Score of each candidate as a source for ``target``.
 
@@ -112,7 +114,7 @@ def select_sources(
     already picked see; ``coverage`` None: :data:`COVERAGE_WEIGHT`, 0: the ``num`` best scores.
     """
     coverage = COVERAGE_WEIGHT if coverage is None else coverage
-    s, seen = _scores(target, views, depths, 12)
+    s, seen = _scores(target, views, depths, FRUSTUM_SAMPLES)
     seen = seen.reshape(len(views), seen.shape[1] * seen.shape[2])
     count = np.zeros(seen.shape[1], np.int64)
     chosen: list[int] = []
