@@ -94,3 +94,7 @@ def test_fine_iterations_are_the_finest_levels_alone():
     assert ref.levels > 1 and not np.array_equal(fine.depth, ref.depth)
     tiled = solve_tiled(sparse, None, image, K, c, iterations=3, fine_iterations=1, tile=96)
     np.testing.assert_allclose(tiled.depth, fine.depth, rtol=1e-5)
+    # a tile's halo covers the level that runs the most iterations, the finest one included
+    more = SolverOptions(iterations=2, fine_iterations=8)
+    assert plan(2048, 2048, max_memory_bytes=1e8, options=more)["halo"] == halo(8, more.offsets, False) + 2
+    assert plan(2048, 2048, max_memory_bytes=1e8, options=opt)["halo"] == halo(4, opt.offsets, False) + 2

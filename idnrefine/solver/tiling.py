@@ -152,7 +152,7 @@ def solve_tiled(
     the core size (even) of every level larger than it (tests, tuning).
     """
     opt = with_overrides(options, SolverOptions, overrides)
-    iterations, offsets, levels, reach = opt.iterations, tuple(opt.offsets), opt.levels, opt.reach
+    offsets, levels, reach = tuple(opt.offsets), opt.levels, opt.reach
     sigma_spatial, sigma_color, anchor, prior_weight = opt.sigma_spatial, opt.sigma_color, opt.anchor, opt.prior_weight
     if tile is not None and (tile < 2 or tile % 2):
         raise ValueError(f"tile must be an even size >= 2, got {tile}")
@@ -214,7 +214,7 @@ def solve_tiled(
         else:
             d, n, cd, cn, img, k = _downsample_strips(d, n, cd, cn, img, k)
 
-    hal = halo(iterations, offsets, False) + 2
+    hal = halo(most_iterations(opt), offsets, False) + 2
     prior: tuple | None = None
     n_levels = len(pyramid)
     for lvl in reversed(range(n_levels)):
@@ -269,6 +269,12 @@ def solve_tiled(
     return numpy_result(res)
 
 
+def most_iterations(opt: SolverOptions) -> int:
+    """The most iterations any pyramid level runs (:func:`~idnrefine.solver.solve.level_iterations`):
+    what a tile's halo must cover."""
+    return max(opt.iterations, opt.fine_iterations or 0)
+
+
 def _tile_pixels(h: int, w: int, budget: int, itemsize: int) -> int:
     """Pixels (core + halo) of one tile within ``budget`` bytes for an ``h x w`` view.
 
@@ -286,5 +292,5 @@ def plan(
     """The tile size ``solve_tiled`` would use for the finest level (for logs and tests)."""
     opt = options or SolverOptions()
     tile_px = _tile_pixels(h, w, int(max_memory_bytes), itemsize)
-    hal = halo(opt.iterations, opt.offsets, False) + 2
+    hal = halo(most_iterations(opt), opt.offsets, False) + 2
     return {"halo": hal, "tile_pixels": tile_px, "core": tile_size(tile_px, hal, h, w)}
