@@ -54,3 +54,22 @@ def test_sparse_input_skips_geometric_term(demo):
     valid = v.depth > 0
     assert np.allclose(c.depth[0, 0].numpy()[valid], 0.5) and np.all(c.depth[0, 0].numpy()[~valid] == 0)
     assert c.normal is None
+
+
+def test_sources_that_observe_nothing_leave_the_view_unchecked(demo):
+    """With ``unobserved=0`` a pixel no source sees gets no trust, but a view of which no source
+    sees any pixel (their depth lies elsewhere, or is SfM points that miss it) was not checked at
+    all: it keeps the input's confidence, as with no sources, instead of 0 everywhere."""
+    v = demo.scene.views[0]
+    blind = [s.__class__(name=s.name, image=s.image, K=s.K, cam_from_world=s.cam_from_world,
+                         depth=np.zeros_like(s.depth)) for s in demo.scene.views[1:]]
+    c = view_confidence(v, blind, unobserved=0.0)
+    valid = v.depth > 0
+    assert np.array_equal(c.depth[0, 0].numpy(), valid.astype(np.float32))
+    assert int(c.observed.sum()) == 0
+    # one source that sees the view: the check is made, and what it does not see gets 0
+    one = view_confidence(v, [*blind, demo.scene.views[1]], unobserved=0.0)
+    seen = one.observed[0, 0].numpy() > 0
+    assert seen.any() and (~seen & valid).any()
+    assert np.all(one.depth[0, 0].numpy()[~seen] == 0)
+    assert one.depth[0, 0].numpy()[seen & valid].mean() > 0.5

@@ -166,16 +166,19 @@ def test_plan_from_poses_ignores_the_sparse_points_and_points_uses_them():
 
 
 def test_a_view_whose_every_pixel_is_cut_keeps_its_input_untrusted(room):
-    """No source can vouch for the target (they measured nothing: ``unobserved=0``), so every hybrid
-    value falls under ``min_confidence``, the solver gets no depth, and the output is the input
-    (nearest-filled), confidence 0, not an empty map."""
+    """The sources contradict every pixel (their surfaces lie twice as far, so the target's points
+    sit in space they saw empty), so every hybrid value falls under ``min_confidence``, the solver
+    gets no depth, and the output is the input (nearest-filled), confidence 0, not an empty map.
+    (Sources that observe nothing leave the view unchecked instead: test_confidence_hybrid.)"""
     t, a, b = room.views[1], room.views[0], room.views[2]
     d = t.gt_depth.astype(np.float32).copy()
     d[:, :20] = 0  # a hole, to be nearest-filled
     initial = {"depth": d, "normal": np.tile(np.float32([0, 0, -1]), d.shape + (1,)),
                "confidence": np.ones_like(d)}
-    wrong = [dataclasses.replace(v, depth=np.zeros_like(v.gt_depth, dtype=np.float32)) for v in (a, b)]
-    r = refine_view(prediction_view(t, initial), wrong, consistency=MVS_CONSISTENCY,
+    wrong = [dataclasses.replace(v, depth=2 * v.gt_depth.astype(np.float32)) for v in (a, b)]
+    # a few pixels near depth edges land on another surface and agree by chance (at most 0.71)
+    cut = dataclasses.replace(MVS_CONSISTENCY, min_confidence=0.8)
+    r = refine_view(prediction_view(t, initial), wrong, consistency=cut,
                     solver=dataclasses.replace(RUN_SOLVER, iterations=2))
     assert r.stats["coverage_solver"] == 0.0 and r.stats["kept_input"]
     assert (r.input_confidence == 0).all() and (r.confidence == 0).all()

@@ -89,7 +89,8 @@ def view_confidence(
         adaptive_tau: widen ``tau`` to the views' own disagreement
             (:func:`idnrefine.confidence.geometric.estimate_tau`).
     Returns:
-        :class:`HybridConfidence` with ``B = 1``.
+        :class:`HybridConfidence` with ``B = 1``; the input's confidence alone where there is no
+        geometric term, no source with depth, or no pixel that any source observes.
     """
     if view.depth is None:
         raise ValueError(f"view {view.name} has no depth to judge")
@@ -99,11 +100,15 @@ def view_confidence(
     if geometric is None:
         geometric = view.meta.get("input") != "sparse"
     srcs = [s for s in sources if s.depth is not None]
-    if not geometric or not srcs:
+
+    def unchecked() -> HybridConfidence:
         ones = torch.where(geometry.valid_depth(d), torch.ones_like(d), torch.zeros_like(d))
         return HybridConfidence(
             c_in, None if n is None else c_in.clone(), c_in, ones, torch.zeros_like(d, dtype=torch.int64)
         )
+
+    if not geometric or not srcs:
+        return unchecked()
     g = geometric_confidence(
         d,
         matrix_tensor(view.K, device),
@@ -121,6 +126,13 @@ def view_confidence(
         free_space=free_space,
         adaptive_tau=adaptive_tau,
     )
+    if not bool(g.observed.any()):
+        # ``unobserved`` tells the pixels no source sees from those the check could judge; when no
+        # source sees any pixel (sources whose depth is SfM points that miss the view, or lies
+        # elsewhere) nothing was judged, so the view is as if it had no sources, not distrusted
+        # everywhere (measured: a hololens-000 check view of case (a), whose four sources had
+        # only SfM points, got confidence 0 everywhere and came out as its nearest fill)
+        return unchecked()
     c_d = c_in * g.depth
     c_n = None if n is None or g.normal is None else c_in * g.normal
     return HybridConfidence(c_d, c_n, c_in, g.depth, g.observed, g.tau)
