@@ -433,6 +433,8 @@ def _run_summary(s: dict, out: str) -> None:
             f"mean confidence {s['mean_confidence']:.3f}{timing} (input {s['input']['kind']}, "
             f"device {s['device']})"
         )
+    for line in s.get("advice") or []:
+        click.echo(f"note: {line}", err=True)
     click.echo(f"summary: {out}/summary.json, previews: {out}/previews/")
 
 

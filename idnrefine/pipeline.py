@@ -834,6 +834,14 @@ def _run_locked(
 
     rows = list(per_view.values())
     fallback = {n: r for n, r in (scene.meta.get("fallback") or {}).items() if n in set(targets)}
+    advice = []
+    if not is_mvs and scene.meta.get("input") == "sparse" and scene.meta.get("layout") in (None, "colmap"):
+        # densifying SfM points fills from 0.1-1 % of the pixels; matching the images does better
+        # (docs/pipeline.md, "Sparse-only workspaces", has the measurement)
+        advice.append(
+            f"{src.path} has no dense maps, only SfM points: `idnrefine mvs {src.path} -o OUT` matches "
+            'its images instead, which measured better on such input (docs/pipeline.md, "Sparse-only workspaces")'
+        )
     return {
         "command": src.command,
         "version": __version__,
@@ -865,6 +873,7 @@ def _run_locked(
         "geometric": geometric_on,
         "sparse_points": points,
         "per_view": per_view,
+        "advice": advice,
     }
 
 

@@ -82,6 +82,23 @@ def test_max_image_size_writes_full_resolution(demo_run, tmp_path):
     assert v.depth.shape == (240, 320) and (v.depth > 0).all()
 
 
+def test_a_sparse_only_run_points_to_mvs(demo_run, tmp_path):
+    """Densifying SfM points measured worse than matching the images: the run says so (a note and
+    the summary's ``advice``); a run on dense maps says nothing of the kind."""
+    root, _ = demo_run
+    ws = root / "colmap"
+    args = ["--max-image-size", "160", "--images", "view_001.png", "--iterations", "2", "--device", "cpu"]
+    r = CliRunner().invoke(main, ["colmap", str(ws), "-o", str(tmp_path / "sparse"), "--input", "sparse", *args])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tmp_path / "sparse" / "summary.json").read_text())
+    assert s["input"]["kind"] == "sparse" and len(s["advice"]) == 1
+    assert "idnrefine mvs" in s["advice"][0] and f"note: {s['advice'][0]}" in r.output
+    r = CliRunner().invoke(main, ["colmap", str(ws), "-o", str(tmp_path / "dense"), *args])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tmp_path / "dense" / "summary.json").read_text())
+    assert s["advice"] == [] and "idnrefine mvs" not in r.output
+
+
 def test_eval_and_fuse_commands(demo_run, tmp_path):
     root, _ = demo_run
     js = tmp_path / "eval.json"
