@@ -173,6 +173,16 @@ def _read_exr(path: Path, kind: str) -> np.ndarray:
 # ---------------------------------------------------------------------------------------- PNG
 
 
+_PNG_FILTER = getattr(cv2, "IMWRITE_PNG_FILTER", None)
+#: lossless at any setting. Huffman-only measured fastest and smallest on 16-bit maps (the LZ77
+#: matches of deflate find little in noisy low bytes): a 640x480 normal map 57 -> 34 ms; one row
+#: filter, "sub", instead of libpng's per-row trial of all five: 48 -> 30 ms for 2 % more bytes
+#: (depth 13 -> 9 ms, 15 % more). An OpenCV without the flag keeps libpng's choice.
+PNG_MAPS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY] + (
+    [] if _PNG_FILTER is None else [_PNG_FILTER, int(cv2.IMWRITE_PNG_FILTER_SUB)]
+)
+
+
 def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_missing: bool = False) -> bytes:
     if kind == "depth":
         if not depth_scale > 0:
@@ -194,13 +204,7 @@ def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_mi
     else:
         n = np.clip(np.where(np.isfinite(a), a, 0.0), -1.0, 1.0)
         img = np.rint((n + 1.0) * 0.5 * _U16).astype(np.uint16)[..., ::-1]  # cv2 writes BGR
-    # lossless at any setting; Huffman-only measured fastest and smallest on 16-bit maps (the LZ77
-    # matches of deflate find little in noisy low bytes): a 640x480 normal map 57 -> 34 ms
-    ok, buf = cv2.imencode(
-        ".png",
-        np.ascontiguousarray(img),
-        [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY],
-    )
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), PNG_MAPS)
     if not ok:
         raise IdnError("PNG encoding failed", path)
     return buf.tobytes()

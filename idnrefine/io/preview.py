@@ -143,14 +143,23 @@ def _visible(panel: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return out
 
 
+_PNG_FILTER = getattr(cv2, "IMWRITE_PNG_FILTER", None)
+#: zlib level 1 (previews are looked at, not archived: 3x faster than the default 3 for ~10 % more
+#: bytes) and one row filter, "up", instead of libpng's per-row trial of all five, which cost more
+#: than the deflate: 640x480 previews 30-45 % faster for 0-6 % more bytes. An OpenCV without the
+#: flag keeps libpng's choice.
+PNG_PREVIEW = [cv2.IMWRITE_PNG_COMPRESSION, 1] + (
+    [] if _PNG_FILTER is None else [_PNG_FILTER, int(cv2.IMWRITE_PNG_FILTER_UP)]
+)
+
+
 def save_png(path: str | Path, rgb: np.ndarray) -> Path:
     """Write an ``(H, W, 3)`` uint8 RGB (or ``(H, W)`` grey) image as PNG, atomically."""
     a = np.asarray(rgb)
     if a.dtype != np.uint8:
         raise ValueError(f"save_png wants uint8, got {a.dtype}")
     bgr = a[..., ::-1] if a.ndim == 3 else a
-    # level 1: previews are looked at, not archived; 3x faster than the default 3 for ~10 % more bytes
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(bgr), PNG_PREVIEW)
     if not ok:
         raise IdnError("PNG encoding failed", path)
     return write_bytes_atomic(path, buf.tobytes())
