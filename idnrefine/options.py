@@ -369,12 +369,15 @@ class MvsOptions:
             0.957 against 0.067 / 0.936 Abs Rel / delta1, a COLMAP workspace 0.060 / 0.954
             against 0.068 / 0.934; 5.2-6.4 s per 640x480 view (1.4-1.7x the sweep's time).
         weights: a network checkpoint (implies ``network``).
-        matching_views: source images each target is matched against (each also checks the
-            target's depth: ``RunOptions.num_source_views`` of them). 4, chosen on the tuning
-            frames (PatchMatch, after the solver, Abs Rel / delta1; docs/mvs.md): a posed folder
-            0.058 / 0.957 with 3, 0.055 / 0.958 with 4 (0.054 / 0.957 also checking against 4),
-            0.052 / 0.961 with 5 at ~1.6x the time; the COLMAP workspace 0.060 / 0.954 with 3,
-            0.054 / 0.958 with 4. A 640x480 view's prediction: 1.0-1.5x the time of 3.
+        matching_views: source images each target is matched against (the first
+            ``RunOptions.num_source_views`` of them, 4, also check the target's depth). 5,
+            chosen on the tuning frames (PatchMatch with its geometric pass and the
+            coverage-aware choice of views, after the solver, Abs Rel / delta1; docs/mvs.md): a
+            posed folder 0.051 / 0.965 with 4, **0.046 / 0.971 with 5**, 0.049 / 0.966 with 6;
+            the COLMAP workspace (``benchmarks/realdata.py`` case (c)) 0.052 / 0.963 with 4,
+            0.047 / 0.969 with 5. A 640x480 view's prediction and pass: 1.24x the time of 4
+            (6.5 against 5.2 s on 2 cores). (Seventh session, before the pass: 3 views 0.058 /
+            0.957, 4 views 0.054 / 0.957.)
         depth_range: ``(near, far)`` to sweep; None: per view, triangulated from the poses (or,
             with ``plan_from="points"``, from the sparse points first), else 2-100x the baseline
             (``idnrefine.mvs.depth_range``).
@@ -404,7 +407,7 @@ class MvsOptions:
 
     predictor: str = "auto"
     weights: str | None = None
-    matching_views: int = 4
+    matching_views: int = 5
     geometric: bool = True
     depth_range: tuple[float, float] | None = None
     plan_from: str = "poses"

@@ -128,15 +128,15 @@ def test_a_pixel_passes_if_one_consistency_view_agrees(room):
 
 
 def test_plan_checks_each_target_against_its_sources():
-    """With the defaults (4 matching views, 4 consistency views), a target is checked against all
-    four of its matching views, each of which gets a prediction; with fewer consistency views,
-    against the first of them."""
+    """With as many consistency views as matching views (4), a target is checked against all four of
+    its matching views, each of which gets a prediction; with fewer consistency views (the defaults:
+    5 matching, 4 consistency), against the first of them."""
     from idnrefine.mvs.stage import plan_views
     from idnrefine.options import MvsOptions, RunOptions
 
     scene = make_demo_scene(4, num_views=5, width=96, height=72, num_points=10).scene
     plan = plan_views(scene, scene.views[1:3], matching_views=4, consistency_views=3)
-    assert MvsOptions().matching_views == RunOptions().num_source_views == 4
+    assert MvsOptions().matching_views == 5 and RunOptions().num_source_views == 4
     for v in scene.views[1:3]:
         assert plan.consistency[v.name] == plan.sources[v.name][:3]
         assert all(n in plan.sources for n in plan.consistency[v.name])  # each gets a prediction
