@@ -838,9 +838,14 @@ def _run_locked(
     if not is_mvs and scene.meta.get("input") == "sparse" and scene.meta.get("layout") in (None, "colmap"):
         # densifying SfM points fills from 0.1-1 % of the pixels; matching the images does better
         # (docs/pipeline.md, "Sparse-only workspaces", has the measurement)
+        why = (
+            "was densified from its SfM points (--input sparse)"
+            if src.input == "sparse"
+            else "has no dense maps, only SfM points"
+        )
         advice.append(
-            f"{src.path} has no dense maps, only SfM points: `idnrefine mvs {src.path} -o OUT` matches "
-            'its images instead, which measured better on such input (docs/pipeline.md, "Sparse-only workspaces")'
+            f"{src.path} {why}: `idnrefine mvs {src.path} -o OUT` matches its images instead, which "
+            'measured better on such input (docs/pipeline.md, "Sparse-only workspaces")'
         )
     return {
         "command": src.command,

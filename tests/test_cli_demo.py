@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -93,6 +94,13 @@ def test_a_sparse_only_run_points_to_mvs(demo_run, tmp_path):
     s = json.loads((tmp_path / "sparse" / "summary.json").read_text())
     assert s["input"]["kind"] == "sparse" and len(s["advice"]) == 1
     assert "idnrefine mvs" in s["advice"][0] and f"note: {s['advice'][0]}" in r.output
+    assert "--input sparse" in s["advice"][0]  # this workspace has maps: the run was told to ignore them
+    bare = tmp_path / "bare"  # the same workspace without its maps: read as points by default
+    shutil.copytree(ws, bare, ignore=shutil.ignore_patterns("stereo"))
+    r = CliRunner().invoke(main, ["colmap", str(bare), "-o", str(tmp_path / "auto"), *args])
+    assert r.exit_code == 0, r.output
+    s = json.loads((tmp_path / "auto" / "summary.json").read_text())
+    assert s["input"]["kind"] == "sparse" and "has no dense maps" in s["advice"][0]
     r = CliRunner().invoke(main, ["colmap", str(ws), "-o", str(tmp_path / "dense"), *args])
     assert r.exit_code == 0, r.output
     s = json.loads((tmp_path / "dense" / "summary.json").read_text())
