@@ -173,13 +173,14 @@ def _read_exr(path: Path, kind: str) -> np.ndarray:
 # ---------------------------------------------------------------------------------------- PNG
 
 
-_PNG_FILTER = getattr(cv2, "IMWRITE_PNG_FILTER", None)
+#: OpenCV's PNG row-filter flag (None in an OpenCV without it, which keeps libpng's per-row choice)
+PNG_FILTER = getattr(cv2, "IMWRITE_PNG_FILTER", None)
 #: lossless at any setting. Huffman-only measured fastest and smallest on 16-bit maps (the LZ77
 #: matches of deflate find little in noisy low bytes): a 640x480 normal map 57 -> 34 ms; one row
 #: filter, "sub", instead of libpng's per-row trial of all five: 48 -> 30 ms for 2 % more bytes
 #: (depth 13 -> 9 ms, 15 % more). An OpenCV without the flag keeps libpng's choice.
 PNG_MAPS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRITE_PNG_STRATEGY_HUFFMAN_ONLY] + (
-    [] if _PNG_FILTER is None else [_PNG_FILTER, int(cv2.IMWRITE_PNG_FILTER_SUB)]
+    [] if PNG_FILTER is None else [PNG_FILTER, int(cv2.IMWRITE_PNG_FILTER_SUB)]
 )
 
 

@@ -21,6 +21,7 @@ import numpy as np
 
 from idnrefine.errors import IdnError
 from idnrefine.io.atomic import write_bytes_atomic
+from idnrefine.io.maps import PNG_FILTER
 
 PERCENTILES = (2.0, 98.0)
 
@@ -143,13 +144,12 @@ def _visible(panel: np.ndarray, depth: np.ndarray) -> np.ndarray:
     return out
 
 
-_PNG_FILTER = getattr(cv2, "IMWRITE_PNG_FILTER", None)
 #: zlib level 1 (previews are looked at, not archived: 3x faster than the default 3 for ~10 % more
 #: bytes) and one row filter, "up", instead of libpng's per-row trial of all five, which cost more
 #: than the deflate: 640x480 previews 30-45 % faster for 0-6 % more bytes. An OpenCV without the
 #: flag keeps libpng's choice.
 PNG_PREVIEW = [cv2.IMWRITE_PNG_COMPRESSION, 1] + (
-    [] if _PNG_FILTER is None else [_PNG_FILTER, int(cv2.IMWRITE_PNG_FILTER_UP)]
+    [] if PNG_FILTER is None else [PNG_FILTER, int(cv2.IMWRITE_PNG_FILTER_UP)]
 )
 
 
