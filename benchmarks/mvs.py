@@ -13,6 +13,7 @@ chosen on; ``--frames 16`` there is the tuning set of docs/mvs.md).
                              [--near-margin 2] [--far-margin 1.25] [--range-percentile 2] [--range-verify-px 2]
                              [--range-views 2] [--coarse-planes 64]
                              [--predictors planesweep,patchmatch] [--pm-sources N] [--pm key=value,...] [--bar]
+                             [--pm-backend numba,torch]
                              [--no-geometric | --geometric TAG [--geometric-targets-only]]
 
 The last switches reproduce the experiments of docs/mvs.md (defaults: the shipped settings).
@@ -139,6 +140,9 @@ def main() -> None:
                     help="comma-separated: planesweep, patchmatch (each with and without the solver)")
     ap.add_argument("--pm-sources", type=int, default=None,
                     help="source views of PatchMatch (default: --sources); consistency views stay the same")
+    ap.add_argument("--pm-backend", default="numba",
+                    help="PatchMatch's back ends, comma-separated: numba (the CPU kernels), torch (the CUDA "
+                    "code path, here on the CPU)")
     ap.add_argument("--pm", default="", help="PatchMatchConfig overrides, e.g. 'range_widen=1.5,conf_sigma=0.3'; "
                     "stages as scale:iterations joined by '/', e.g. 'stages=0.5:4/1:1'")
     ap.add_argument("--bar", action="store_true",
@@ -207,8 +211,10 @@ def main() -> None:
         predictors.append(("plane sweep (built-in)", PlaneSweepPredictor(cfg), args.sources))
     if "patchmatch" in wanted:
         # with --geometric the photometric pass runs the schedule that leaves full size to the pass
-        predictors.append(("patchmatch (numba)", PatchMatchPredictor(pm_cfg, geometric=bool(args.geometric)),
-                           args.pm_sources or args.sources))
+        for be in args.pm_backend.split(","):
+            predictors.append((f"patchmatch ({be})",
+                               PatchMatchPredictor(pm_cfg, geometric=bool(args.geometric), backend=be),
+                               args.pm_sources or args.sources))
     if args.weights:
         predictors.append((f"network ({Path(args.weights).name})", load_predictor(args.weights), args.sources))
     h, w = targets[0].height, targets[0].width
@@ -217,7 +223,8 @@ def main() -> None:
     print("| predictor | sources | stage | " + " | ".join(KEYS) + " | s/view | s/MP | s/MP/source |")
     print("|" + "---|" * (len(KEYS) + 6))
     for label, pred, nsrc in predictors:
-        tag = label.split()[0] + ("-before-geom" if args.geometric and label.startswith("patchmatch") else "")
+        tag = label.split()[0] + ("-torch" if label == "patchmatch (torch)" else "")
+        tag += "-before-geom" if args.geometric and label.startswith("patchmatch") else ""
         cache = None if args.cache is None else Path(args.cache) / tag
         a, f, b, tp, tr = evaluate(pred, scene, targets, nsrc, args.iterations, cache,
                                    args.consistency_views, args.cut, args.tau,

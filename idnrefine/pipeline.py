@@ -570,7 +570,7 @@ def run_views(
         assert m is not None
         if predictor is None:
             predictor_obj = load_predictor(m, device=dev)  # a bad checkpoint fails before anything is written
-        resolved = getattr(predictor_obj, "name", None) or predictor_name(m, dev)
+        resolved = getattr(predictor_obj, "name", None) or predictor_name(m)
     network = scene.meta.get("layout") in ("mvsnet", "openmvs")
     consistency = o.consistency or (
         MVS_CONSISTENCY if is_mvs else NETWORK_CONSISTENCY if network else COLMAP_CONSISTENCY

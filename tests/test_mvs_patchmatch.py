@@ -93,11 +93,9 @@ def test_a_source_that_sees_something_else_does_not_vote(room):
 
 
 def test_predictor_and_options_select_patchmatch(synthetic_plane_scene):
-    # auto without a shipped network: PatchMatch on the CPU, the plane sweep on CUDA (no PatchMatch there)
+    # auto without a shipped network: PatchMatch, on CUDA too (its torch back end)
     assert predictor_name(MvsOptions()) == "patchmatch" and load_predictor(MvsOptions()).name == "patchmatch"
-    assert predictor_name(MvsOptions(), "cuda") == "planesweep"
-    assert load_predictor(MvsOptions(), device="cuda").name == "planesweep"  # built on the CPU: no GPU needed
-    assert load_predictor(MvsOptions(predictor="patchmatch"), device="cuda").name == "patchmatch"  # as asked
+    assert load_predictor(MvsOptions(), device="cuda").name == "patchmatch"  # built on the CPU: no GPU needed
     assert predictor_name(MvsOptions(predictor="planesweep")) == "planesweep"
     assert load_predictor(MvsOptions(predictor="planesweep")).name == "planesweep"
     assert MvsOptions(predictor="patchmatch").check().predictor == "patchmatch"

@@ -37,7 +37,9 @@ view every pixel carries a plane hypothesis: a depth and a camera-frame normal.
 
 The kernels are ``@njit(parallel=True, fastmath=True, cache=True)``, ``prange`` over the rows of
 one checkerboard colour; random numbers are a hash of (seed, stage, iteration, pixel, draw), so a
-run is deterministic whatever the thread count. No torch path for CUDA yet.
+run is deterministic whatever the thread count. The same stage in torch
+(:mod:`idnrefine.mvs.patchmatch_torch`, the same random draws) runs on CUDA (``device=``) and where
+numba is missing.
 """
 
 from __future__ import annotations
@@ -300,16 +302,26 @@ def _weights_kernel(ref, wdy, wdx, sigma_s, sigma_c, min_var, wts, stats):
                 )
                 wts[y, x, k] = g
                 tot += g
+            # the moments of the stored (float32) weights, about the mean: the one-pass
+            # E[v^2] - E[v]^2 with float32 weights was off by ~1e-3 (0-255 scale), as much as a
+            # texture-poor window's whole variance
+            gs = 0.0
             m = 0.0
-            m2 = 0.0
             for k in range(n):
                 v = min(max(y + wdy[k], 0), h - 1)
                 u = min(max(x + wdx[k], 0), w - 1)
-                g = wts[y, x, k] / tot
-                wts[y, x, k] = g
+                wts[y, x, k] = wts[y, x, k] / tot
+                g = np.float64(wts[y, x, k])
+                gs += g
                 m += g * ref[v, u]
-                m2 += g * ref[v, u] * ref[v, u]
-            var = m2 - m * m
+            m /= gs
+            var = 0.0
+            for k in range(n):
+                v = min(max(y + wdy[k], 0), h - 1)
+                u = min(max(x + wdx[k], 0), w - 1)
+                e = ref[v, u] - m
+                var += wts[y, x, k] * e * e
+            var /= gs
             stats[y, x, 0] = m
             stats[y, x, 1] = var if var >= min_var else -1.0
 
@@ -329,9 +341,14 @@ def _view_cost(ref, src, wts, stats, x, y, wdy, wdx, h0, h1, h2, h3, h4, h5, h6,
     cv = (h3 * x + h4 * y + h5) / z
     if cu < 0.0 or cv < 0.0 or cu > ws - 1.0 or cv > hs - 1.0:
         return 2.0
+    # moments about the target's mean (the source matches it where it matters): the one-pass
+    # formula about 0 with float32 weights lost ~1e-3 of a 0-255 variance to rounding
+    mr = stats[y, x, 0]
+    gs = 0.0
     ms = 0.0
     m2 = 0.0
     mrs = 0.0
+    mr_ = 0.0
     for k in range(wdy.shape[0]):
         v = min(max(y + wdy[k], 0), h - 1)
         u = min(max(x + wdx[k], 0), w - 1)
@@ -345,17 +362,23 @@ def _view_cost(ref, src, wts, stats, x, y, wdy, wdx, h0, h1, h2, h3, h4, h5, h6,
         iv = np.int64(sv)
         fu = su - iu
         fv = sv - iv
-        s = (src[iv, iu] * (1 - fu) + src[iv, iu + 1] * fu) * (1 - fv) + (
-            src[iv + 1, iu] * (1 - fu) + src[iv + 1, iu + 1] * fu
-        ) * fv
+        s = (
+            (src[iv, iu] * (1 - fu) + src[iv, iu + 1] * fu) * (1 - fv)
+            + (src[iv + 1, iu] * (1 - fu) + src[iv + 1, iu + 1] * fu) * fv
+            - mr
+        )
+        r = ref[v, u] - mr
         g = wts[y, x, k]
+        gs += g
         ms += g * s
         m2 += g * s * s
-        mrs += g * s * ref[v, u]
-    vs = m2 - ms * ms
+        mrs += g * s * r
+        mr_ += g * r
+    ms /= gs
+    vs = m2 / gs - ms * ms
     if vs < 1e-6:
         return 2.0
-    ncc = (mrs - stats[y, x, 0] * ms) / math.sqrt(vr * vs)
+    ncc = (mrs / gs - mr_ / gs * ms) / math.sqrt(vr * vs)
     return min(2.0, max(0.0, 1.0 - ncc))
 
 
@@ -698,6 +721,65 @@ def _nearest(maps: np.ndarray, h: int, w: int) -> np.ndarray:
     return np.ascontiguousarray(maps[:, ys][:, :, xs], dtype=np.float32)
 
 
+def _backend(device: str | torch.device | None, backend: str) -> tuple[torch.device, bool]:
+    """The device and whether the torch back end runs (the rule in :func:`patch_match`'s docstring)."""
+    if backend not in ("auto", "numba", "torch"):
+        raise ValueError(f"patchmatch backend must be auto, numba or torch, got {backend!r}")
+    dev = torch.device(device if device is not None else "cpu")
+    if backend == "numba" and dev.type != "cpu":
+        raise ValueError(f"the numba back end runs on the CPU, not {dev}")
+    return dev, backend == "torch" or (backend == "auto" and (dev.type != "cpu" or not HAVE_NUMBA))
+
+
+def _random_planes(h, w, kinv, inv_near, inv_far, key, device, use_torch):
+    """Random start planes ``(h, w)``, ``(h, w, 3)`` float64 (the same draws on both back ends)."""
+    if use_torch:
+        from idnrefine.mvs.patchmatch_torch import init_planes
+
+        d, n = init_planes(h, w, torch.as_tensor(kinv, dtype=torch.float64, device=device), inv_near, inv_far, key)
+        return d.cpu().numpy(), n.cpu().numpy()
+    depth, normal = np.empty((h, w)), np.empty((h, w, 3))
+    _init_kernel(depth, normal, kinv, inv_near, inv_far, key)
+    return depth, normal
+
+
+def _numba_stage(
+    ref, srcs, kinv, A, b, geo, wdy, wdx, regions, depth, normal,
+    *, cfg, iterations, key, inv_near, inv_far, perturb, min_var, device,
+):  # fmt: skip
+    """One stage on the numba kernels: score the start planes, then ``iterations`` red-black
+    iterations. Returns ``depth, normal, cost, nviews`` (as :func:`patchmatch_torch.run_stage`)."""
+    sh, sw = ref.shape
+    s = srcs.shape[0]
+    rdy, rdx, rcount = regions
+    wts = np.empty((sh, sw, wdy.size), np.float32)
+    stats = np.empty((sh, sw, 2), np.float32)
+    _weights_kernel(ref, wdy, wdx, cfg.sigma_spatial, cfg.sigma_color, min_var, wts, stats)
+    depth, normal = np.ascontiguousarray(depth, np.float64), np.ascontiguousarray(normal, np.float64)
+    vcost, cost, nviews = np.empty((s, sh, sw)), np.empty((sh, sw)), np.zeros((sh, sw), np.int64)
+    _score_kernel(
+        ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, depth, normal, cfg.fallback_k, vcost, cost, nviews
+    )  # fmt: skip
+    for it in range(iterations):
+        good = cfg.good_threshold * math.exp(-(it * it) / 90.0)
+        for colour in (0, 1):
+            _pass_kernel(
+                ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, rdy, rdx, rcount,
+                depth, normal, vcost, cost, nviews,
+                colour, it, key, inv_near, inv_far, perturb,
+                good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
+            )  # fmt: skip
+        perturb *= 0.5
+    return depth, normal, cost, nviews
+
+
+def _torch_stage(*args, **kwargs):
+    """One stage on the torch back end (:func:`idnrefine.mvs.patchmatch_torch.run_stage`)."""
+    from idnrefine.mvs.patchmatch_torch import run_stage
+
+    return run_stage(*args, **kwargs)
+
+
 def patch_match(
     image: np.ndarray,
     sources: np.ndarray,
@@ -710,6 +792,8 @@ def patch_match(
     *,
     source_depths: np.ndarray | None = None,
     init: tuple[np.ndarray, np.ndarray] | None = None,
+    device: str | torch.device | None = None,
+    backend: str = "auto",
 ) -> PatchMatchResult:
     """PatchMatch stereo of one target against its sources.
 
@@ -725,10 +809,15 @@ def patch_match(
             no geometric term).
         init: ``(depth (H, W), normal (H, W, 3))`` the photometric result to start the geometric
             pass from (pixels with depth 0 start from random planes); needed with ``source_depths``.
+        device: where the torch back end runs (``"cuda"`` selects it); None: the CPU.
+        backend: ``"numba"`` (the CPU kernels), ``"torch"`` (:mod:`idnrefine.mvs.patchmatch_torch`,
+            the same stage vectorised, on ``device``) or ``"auto"``: torch on a non-CPU ``device``
+            or where numba is missing, else numba.
     Returns:
         :class:`PatchMatchResult` at the target's resolution.
     """
     cfg = (config or PatchMatchConfig()).check()
+    dev, use_torch = _backend(device, backend)
     if not (0 < depth_min < depth_max):
         raise ValueError(f"need 0 < depth_min < depth_max, got {depth_min}, {depth_max}")
     if (source_depths is None) != (init is None):
@@ -750,8 +839,7 @@ def patch_match(
         normal = np.ascontiguousarray(init[1], dtype=np.float64)
         missing = ~(np.isfinite(depth) & (depth > 0)) | ~np.isfinite(normal).all(-1)
         if missing.any():  # random planes where the photometric pass judged nothing
-            rd, rn = np.empty((h, w)), np.empty((h, w, 3))
-            _init_kernel(rd, rn, np.linalg.inv(K), inv_near, inv_far, cfg.seed * 16 + 15)
+            rd, rn = _random_planes(h, w, np.linalg.inv(K), inv_near, inv_far, cfg.seed * 16 + 15, dev, use_torch)
             depth[missing], normal[missing] = rd[missing], rn[missing]
         depth = np.clip(depth, near, far)
     for si, stage in enumerate(stages):
@@ -765,32 +853,20 @@ def patch_match(
             geo = (srcd, np.ascontiguousarray(np.linalg.inv(A)), gw, float(cfg.geom_max_px))
         else:
             geo = (np.zeros((s, 1, 1), np.float32), np.zeros((s, 3, 3)), np.zeros(s), 1.0)
-        wts = np.empty((sh, sw, wdy.size), np.float32)
-        stats = np.empty((sh, sw, 2), np.float32)
-        _weights_kernel(ref, wdy, wdx, cfg.sigma_spatial, cfg.sigma_color, MIN_NCC_VAR, wts, stats)
         if depth is None:
-            depth, normal = np.empty((sh, sw)), np.empty((sh, sw, 3))
-            _init_kernel(depth, normal, kinv, inv_near, inv_far, cfg.seed * 16 + si)
+            depth, normal = _random_planes(sh, sw, kinv, inv_near, inv_far, cfg.seed * 16 + si, dev, use_torch)
             perturb = cfg.perturbation
         else:
             assert normal is not None  # set with depth by the first stage
             depth, normal = _upsample_planes(depth, normal, sh, sw)
             perturb = cfg.fine_perturbation
-        vcost, cost, nviews = np.empty((s, sh, sw)), np.empty((sh, sw)), np.zeros((sh, sw), np.int64)
-        _score_kernel(
-            ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, depth, normal, cfg.fallback_k, vcost, cost, nviews
-        )  # fmt: skip
         key = cfg.seed * 16 + si + (8 if geometric else 0)
-        for it in range(stage.iterations):
-            good = cfg.good_threshold * math.exp(-(it * it) / 90.0)
-            for colour in (0, 1):
-                _pass_kernel(
-                    ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, rdy, rdx, rcount,
-                    depth, normal, vcost, cost, nviews,
-                    colour, it, key, inv_near, inv_far, perturb,
-                    good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
-                )  # fmt: skip
-            perturb *= 0.5
+        run = _torch_stage if use_torch else _numba_stage
+        depth, normal, cost, nviews = run(
+            ref, srcs, kinv, A, b, geo, wdy, wdx, (rdy, rdx, rcount), depth, normal,
+            cfg=cfg, iterations=stage.iterations, key=key, inv_near=inv_near, inv_far=inv_far,
+            perturb=perturb, min_var=MIN_NCC_VAR, device=dev,
+        )  # fmt: skip
     assert depth is not None and normal is not None
     if depth.shape != (h, w):  # the last stage below full resolution
         depth, normal = _upsample_planes(depth, normal, h, w)
@@ -813,16 +889,22 @@ def patch_match(
 
 
 class PatchMatchPredictor:
-    """:func:`patch_match` as a :class:`~idnrefine.mvs.prediction.Predictor` (CPU, numba).
+    """:func:`patch_match` as a :class:`~idnrefine.mvs.prediction.Predictor`: the numba kernels for
+    CPU tensors, the torch back end on the tensors' device otherwise (CUDA).
 
     ``geometric``: a geometric pass will follow every prediction (``MvsOptions.geometric``), so the
-    photometric pass runs ``config.stages_before_geom`` instead of ``config.stages``."""
+    photometric pass runs ``config.stages_before_geom`` instead of ``config.stages``. ``backend``: as
+    :func:`patch_match`'s (``"torch"`` on CPU tensors runs the CUDA code path on the CPU)."""
 
     name = "patchmatch"
 
-    def __init__(self, config: PatchMatchConfig | None = None, *, geometric: bool = False) -> None:
+    def __init__(
+        self, config: PatchMatchConfig | None = None, *, geometric: bool = False, backend: str = "auto"
+    ) -> None:
         self.config = (config or PatchMatchConfig()).check()
         self.geometric = bool(geometric)
+        _backend(None, backend)  # a bad name fails here, not at the first view
+        self.backend = backend
         self._photometric = (
             dataclasses.replace(self.config, stages=tuple(self.config.stages_before_geom))
             if self.geometric
@@ -843,7 +925,8 @@ class PatchMatchPredictor:
         source_depths: Tensor | None = None,
         init: Prediction | None = None,
     ) -> Prediction:
-        """Shapes as :class:`~idnrefine.mvs.prediction.Predictor`; runs per batch item on the CPU.
+        """Shapes as :class:`~idnrefine.mvs.prediction.Predictor`; runs per batch item, on the CPU's
+        numba kernels or on ``image``'s device (:func:`patch_match`'s ``device``).
 
         With ``source_depths (B, S, 1, H, W)`` (the sources' predictions, 0 = none) and ``init``
         (the target's own photometric prediction): the geometric pass of :func:`patch_match`."""
@@ -870,6 +953,8 @@ class PatchMatchPredictor:
                 depth_min,
                 depth_max,
                 self.config if geo else self._photometric,
+                device=image.device,
+                backend=self.backend,
                 **geo,
             )
             outs.append(r)

@@ -51,8 +51,8 @@ def load_predictor(
 
     ``predictor="auto"`` is the shipped network checkpoint when one is shipped in
     ``idnrefine/mvs/weights/``, else PatchMatch (:class:`~idnrefine.mvs.patchmatch.PatchMatchPredictor`:
-    better than the plane sweep after the solver on both tuning benchmarks, docs/mvs.md), or the
-    plane sweep on a CUDA ``device`` (PatchMatch runs on the CPU only). ``weights`` loads the
+    better than the plane sweep after the solver on both tuning benchmarks, docs/mvs.md; on a CUDA
+    ``device`` its torch back end). ``weights`` loads the
     network from that checkpoint. A string or path instead of options is a checkpoint
     (``"planesweep"``, ``"patchmatch"``: those).
     """
@@ -61,7 +61,7 @@ def load_predictor(
     elif not isinstance(options, MvsOptions):
         spec = str(options)
         options = MvsOptions(predictor=spec) if spec in ("planesweep", "patchmatch") else MvsOptions(weights=spec)
-    name, weights = _resolve(options, device)
+    name, weights = _resolve(options)
     if name == PlaneSweepPredictor.name:
         return PlaneSweepPredictor()
     if name == "patchmatch":
@@ -88,22 +88,21 @@ def network_weights(options: MvsOptions) -> str | Path | None:
     return weights
 
 
-def _resolve(options: MvsOptions, device: str | torch.device) -> tuple[str, str | Path | None]:
+def _resolve(options: MvsOptions) -> tuple[str, str | Path | None]:
     """The one rule of :func:`load_predictor` and :func:`predictor_name`: the predictor's name and,
-    for the network, its checkpoint (IdnError for ``network`` without one)."""
+    for the network, its checkpoint (IdnError for ``network`` without one). The same on every
+    device: PatchMatch runs on CUDA too (its torch back end)."""
     if options.predictor == "planesweep":
         return PlaneSweepPredictor.name, None
     weights = network_weights(options)
     if weights is not None:
         return "network", weights
-    if options.predictor == "auto" and torch.device(device).type == "cuda":
-        return PlaneSweepPredictor.name, None  # PatchMatch has no CUDA path; the sweep's torch code has
     return "patchmatch", None
 
 
-def predictor_name(options: MvsOptions, device: str | torch.device = "cpu") -> str:
+def predictor_name(options: MvsOptions) -> str:
     """The name of the predictor :func:`load_predictor` would return, without loading it."""
     try:
-        return _resolve(options, device)[0]
+        return _resolve(options)[0]
     except IdnError:  # --predictor network without a checkpoint: named as asked
         return "network"
