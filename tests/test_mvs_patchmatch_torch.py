@@ -13,7 +13,7 @@ from idnrefine.demo.scene import make_demo_scene
 from idnrefine.mvs import patchmatch as pm
 from idnrefine.mvs import patchmatch_torch as pt
 from idnrefine.mvs.patchmatch import PatchMatchConfig, PatchMatchPredictor, PatchMatchStage, patch_match
-from idnrefine.mvs.stage import predict_view
+from idnrefine.mvs.stage import geometric_view, predict_view
 
 QUICK = PatchMatchConfig(stages=(PatchMatchStage(0.5, 3), PatchMatchStage(1.0, 2)))
 
@@ -133,22 +133,33 @@ def test_the_torch_back_end_runs_the_geometric_pass(room):
 
 
 def test_backend_selection(room, monkeypatch):
-    """numba on the CPU, torch on another device or without numba; the numba kernels refuse a GPU."""
+    """numba on the CPU, torch on another device or without numba (``IDNREFINE_NO_NUMBA``, as the
+    solver); the numba kernels refuse a GPU; the predictor runs either back end end to end."""
     cpu = torch.device("cpu")
-    assert pm._backend(None, "auto") == (cpu, pm.HAVE_NUMBA is False)
+    monkeypatch.delenv("IDNREFINE_NO_NUMBA", raising=False)
+    assert pm._backend(None, "auto") == (cpu, not pm.HAVE_NUMBA)
     assert pm._backend("cuda", "auto") == (torch.device("cuda"), True)
     assert pm._backend(None, "torch") == (cpu, True)
-    monkeypatch.setattr(pm, "HAVE_NUMBA", False)
+    monkeypatch.setenv("IDNREFINE_NO_NUMBA", "1")
     assert pm._backend(None, "auto") == (cpu, True)
+    monkeypatch.delenv("IDNREFINE_NO_NUMBA")
     with pytest.raises(ValueError, match="CPU"):
         pm._backend("cuda", "numba")
     with pytest.raises(ValueError, match="backend"):
-        pm._backend(None, "opencl")
-    # the predictor on CPU tensors runs the numba kernels: the same maps as patch_match's numba path
+        PatchMatchPredictor(backend="opencl")
+    # prediction and geometric pass through the Predictor interface on both back ends
     t, srcv, args = room
-    monkeypatch.setattr(pm, "HAVE_NUMBA", True)
-    out = predict_view(t, srcv, PatchMatchPredictor(QUICK), (args[5], args[6]))
-    assert out["depth"].shape == (120, 160)
+    quick = dataclasses.replace(QUICK, stages_before_geom=(PatchMatchStage(0.5, 2),))
+    maps = {}
+    for be in ("numba", "torch"):
+        p = PatchMatchPredictor(quick, geometric=True, backend=be)
+        first = {s.name: predict_view(s, [v for v in [t, *srcv] if v is not s][:3], p, (args[5], args[6]))
+                 for s in [t, *srcv]}  # fmt: skip
+        maps[be] = geometric_view(t, srcv, p, (args[5], args[6]), first[t.name], [first[s.name] for s in srcv])
+        assert maps[be]["depth"].shape == (120, 160) and 0 <= maps[be]["confidence"].min()
+    m = (t.gt_depth > 0) & (maps["numba"]["depth"] > 0) & (maps["torch"]["depth"] > 0)
+    rel = {be: float(np.median(np.abs(maps[be]["depth"] - t.gt_depth)[m] / t.gt_depth[m])) for be in maps}
+    assert rel["torch"] < 0.01 and abs(rel["torch"] - rel["numba"]) < 0.3 * rel["numba"] + 1e-4, rel
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device here: the torch path is tested on the CPU")

@@ -56,7 +56,7 @@ import torch.nn.functional as F
 from idnrefine.errors import IdnError
 from idnrefine.mvs.planesweep import to_gray
 from idnrefine.mvs.prediction import Prediction, fitted_normals
-from idnrefine.solver.fast import HAVE_NUMBA, jit_kernel, njit, prange
+from idnrefine.solver.fast import HAVE_NUMBA, jit_kernel, njit, numba_available, prange
 
 Tensor = torch.Tensor
 
@@ -728,7 +728,8 @@ def _backend(device: str | torch.device | None, backend: str) -> tuple[torch.dev
     dev = torch.device(device if device is not None else "cpu")
     if backend == "numba" and dev.type != "cpu":
         raise ValueError(f"the numba back end runs on the CPU, not {dev}")
-    return dev, backend == "torch" or (backend == "auto" and (dev.type != "cpu" or not HAVE_NUMBA))
+    # numba_available: numba importable and not switched off (IDNREFINE_NO_NUMBA, as for the solver)
+    return dev, backend == "torch" or (backend == "auto" and (dev.type != "cpu" or not numba_available()))
 
 
 def _random_planes(h, w, kinv, inv_near, inv_far, key, device, use_torch):
@@ -812,7 +813,7 @@ def patch_match(
         device: where the torch back end runs (``"cuda"`` selects it); None: the CPU.
         backend: ``"numba"`` (the CPU kernels), ``"torch"`` (:mod:`idnrefine.mvs.patchmatch_torch`,
             the same stage vectorised, on ``device``) or ``"auto"``: torch on a non-CPU ``device``
-            or where numba is missing, else numba.
+            or where numba is missing (or ``IDNREFINE_NO_NUMBA`` is set), else numba.
     Returns:
         :class:`PatchMatchResult` at the target's resolution.
     """
