@@ -191,22 +191,39 @@ def _passive_omp() -> None:
 #: printed before the solver first runs when numba's kernels are not in its on-disk cache: the
 #: compilation is ~30 s of silence otherwise (no progress bar when stderr is not a terminal)
 COMPILE_NOTICE = "compiling the solver's kernels (first run after install, about 30 s)..."
+#: the same for ``mvs``'s PatchMatch kernels (~20 s), alone or with the solver's
+PATCHMATCH_COMPILE_NOTICE = "compiling PatchMatch's kernels (first run after install, about 20 s)..."
+BOTH_COMPILE_NOTICE = "compiling PatchMatch's and the solver's kernels (first run after install, about 50 s)..."
 #: the progress stages after which the solver's kernels run (the pipeline's ``progress`` stages)
 _SOLVER_STAGES = ("predict", "refine", "view")
 
 
-def _needs_compiling(device: str) -> bool:
-    """True when this run's solver will compile numba's kernels (CPU runs without a warm cache)."""
+def _compile_notice(device: str, mvs: MvsOptions | None = None) -> str | None:
+    """The notice for the numba kernels this run will compile (CPU runs without a warm cache), or
+    None: the solver's, and with ``mvs`` selecting PatchMatch its kernels too."""
     from idnrefine.solver import fast
     from idnrefine.tensors import resolve_device
 
-    return resolve_device(device).type == "cpu" and not fast.kernels_cached()
+    if resolve_device(device).type != "cpu":
+        return None
+    solver = not fast.kernels_cached()
+    patchmatch = False
+    if mvs is not None:
+        from idnrefine.mvs.predictor import predictor_name
+
+        if predictor_name(mvs) == "patchmatch":
+            from idnrefine.mvs import patchmatch as pm
+
+            patchmatch = not pm.kernels_cached()
+    if solver and patchmatch:
+        return BOTH_COMPILE_NOTICE
+    return COMPILE_NOTICE if solver else PATCHMATCH_COMPILE_NOTICE if patchmatch else None
 
 
-def _progress_bar(unit: str = "view", *, device: str | None = None):
+def _progress_bar(unit: str = "view", *, device: str | None = None, mvs: MvsOptions | None = None):
     """A tqdm bar on stderr driven by ``progress(stage, done, total)``; hidden when not a TTY.
 
-    With ``device``, the first solver stage with work left says :data:`COMPILE_NOTICE` first
+    With ``device``, the first solver stage with work left says :func:`_compile_notice` first
     where the kernels are not cached (errors found before that still come as one line alone).
     """
     from tqdm import tqdm
@@ -216,8 +233,9 @@ def _progress_bar(unit: str = "view", *, device: str | None = None):
 
     def progress(stage: str, done: int, total: int) -> None:
         if notice and stage in _SOLVER_STAGES and done < total:
-            if _needs_compiling(notice.pop()):
-                tqdm.write(COMPILE_NOTICE, file=sys.stderr)
+            text = _compile_notice(notice.pop(), mvs)
+            if text is not None:
+                tqdm.write(text, file=sys.stderr)
         if bar.total != total:
             bar.reset(total=total)
         bar.set_description(stage)
@@ -703,7 +721,7 @@ def mvs_cmd(
         layout=layout,
         frames=tuple(frames) or None,
     ).check()
-    bar, progress = _progress_bar(device=options.device)
+    bar, progress = _progress_bar(device=options.device, mvs=mvs)
     try:
         s = run_mvs(input_path, out, options, mvs, progress=progress)
     finally:

@@ -26,7 +26,7 @@ import pytest
 from click.testing import CliRunner
 from helpers import tree_hash
 
-from idnrefine.cli import COMPILE_NOTICE, main
+from idnrefine.cli import BOTH_COMPILE_NOTICE, COMPILE_NOTICE, PATCHMATCH_COMPILE_NOTICE, main
 
 ROOT = Path(__file__).resolve().parents[1]
 #: small settings: 64 px working size, one iteration, CPU
@@ -64,8 +64,9 @@ def refined(demo_workspace, tmp_path_factory) -> Path:
 
 
 def _lines(stderr: str) -> list[str]:
-    """stderr's lines without the one-time compile notice (a fresh install prints it first)."""
-    return [ln for ln in stderr.splitlines() if ln.strip() and ln != COMPILE_NOTICE]
+    """stderr's lines without the one-time compile notices (a fresh install prints one first)."""
+    notices = (COMPILE_NOTICE, PATCHMATCH_COMPILE_NOTICE, BOTH_COMPILE_NOTICE)
+    return [ln for ln in stderr.splitlines() if ln.strip() and ln not in notices]
 
 
 def _one_line(stderr: str, start: str, *expect: str) -> str:
@@ -602,6 +603,29 @@ def test_compile_notice_before_the_solver(workspace, tmp_path, monkeypatch, cach
     # an error found before the solver runs is still one line alone
     r = CliRunner().invoke(main, ["colmap", str(tmp_path / "nope"), "-o", str(tmp_path / "o2"), *SMALL])
     assert r.exit_code == 2 and len(r.stderr.splitlines()) == 1, r.stderr
+
+
+def test_compile_notice_names_patchmatchs_kernels_for_mvs(monkeypatch):
+    """``mvs`` with PatchMatch compiles its kernels too (~20 s on a fresh install): the notice says
+    which kernels; a CUDA run or the plane sweep compiles none of PatchMatch's."""
+    from idnrefine import cli
+    from idnrefine.mvs import patchmatch
+    from idnrefine.options import MvsOptions
+    from idnrefine.solver import fast
+
+    assert isinstance(patchmatch.kernels_cached(), bool)
+    pm_opts, sweep = MvsOptions(predictor="patchmatch"), MvsOptions(predictor="planesweep")
+    for solver_cached, pm_cached, want in (
+        (True, True, None),
+        (False, True, COMPILE_NOTICE),
+        (True, False, PATCHMATCH_COMPILE_NOTICE),
+        (False, False, BOTH_COMPILE_NOTICE),
+    ):
+        monkeypatch.setattr(fast, "kernels_cached", lambda *a, c=solver_cached: c)
+        monkeypatch.setattr(patchmatch, "kernels_cached", lambda c=pm_cached: c)
+        assert cli._compile_notice("cpu", pm_opts) == want
+        assert cli._compile_notice("cpu", sweep) == (None if solver_cached else COMPILE_NOTICE)
+        assert cli._compile_notice("cpu") == (None if solver_cached else COMPILE_NOTICE)  # colmap, refine
 
 
 def test_cv2_png_encoding_survives_the_clis_imports():

@@ -670,6 +670,14 @@ if HAVE_NUMBA:
     _pass_kernel = jit_kernel(_pass_kernel, fastmath=True)
 
 
+def kernels_cached() -> bool:
+    """True when numba's on-disk cache holds PatchMatch's kernels (compiling them takes ~20 s on
+    the first run after an install: the CLI says so first); as :func:`idnrefine.solver.fast.kernels_cached`."""
+    from idnrefine.solver import fast
+
+    return fast.kernels_cached((_weights_kernel, _init_kernel, _score_kernel, _pass_kernel))
+
+
 # ------------------------------------------------------------------------------------------ driver
 
 

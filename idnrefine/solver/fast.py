@@ -1337,8 +1337,9 @@ def numba_available() -> bool:
     return HAVE_NUMBA and os.environ.get("IDNREFINE_NO_NUMBA", "") == ""
 
 
-def kernels_cached() -> bool:
-    """True when numba's on-disk cache holds every solver kernel for this source and numba version.
+def kernels_cached(kernels: tuple | None = None) -> bool:
+    """True when numba's on-disk cache holds every solver kernel (or every one of ``kernels``, numba
+    dispatchers of another module: PatchMatch's) for this source and numba version.
 
     Compiling them takes ~30 s on the first run after an install (or an edit of this file): the
     CLI says so first. numba writes ``__pycache__/fast.KERNEL-LINE.pyXY.nbi`` (an index: numba's
@@ -1349,7 +1350,7 @@ def kernels_cached() -> bool:
     """
     if not numba_available():
         return True
-    for kernel in (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb):
+    for kernel in kernels or (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb):
         index = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
         if index is None:  # a NullCache: compiled in every process
             return False
