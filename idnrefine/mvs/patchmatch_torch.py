@@ -20,10 +20,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 import torch.nn.functional as F
+
+if TYPE_CHECKING:
+    from idnrefine.mvs.patchmatch import PatchMatchConfig
 
 Tensor = torch.Tensor
 
@@ -142,8 +146,23 @@ class StageMaps:
     max_px: float
 
 
-def stage_maps(ref, srcs, kinv, A, b, geo, wdy, wdx, sigma_s, sigma_c, min_var, device) -> StageMaps:
-    """The numpy maps of one stage (as the numba kernels take them) as :class:`StageMaps`."""
+def stage_maps(
+    ref: np.ndarray,
+    srcs: np.ndarray,
+    kinv: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    geo: tuple,
+    wdy: np.ndarray,
+    wdx: np.ndarray,
+    sigma_s: float,
+    sigma_c: float,
+    min_var: float,
+    device: torch.device,
+) -> StageMaps:
+    """The numpy maps of one stage (as the numba kernels take them) as :class:`StageMaps` on ``device``.
+
+    ``geo``: ``(source depths (S, Hs, Ws), A^-1 (S, 3, 3), weights (S,), max_px)`` as the kernels'."""
     f = torch.float32
 
     def t(a, dtype=f):
@@ -429,7 +448,7 @@ def run_stage(
     depth: np.ndarray,
     normal: np.ndarray,
     *,
-    cfg,
+    cfg: PatchMatchConfig,
     iterations: int,
     key: int,
     inv_near: float,
@@ -445,7 +464,7 @@ def run_stage(
         numpy ``depth (H, W)``, ``normal (H, W, 3)`` float64, ``cost (H, W)``, ``nviews (H, W)`` int64.
     """
     m = stage_maps(ref, srcs, kinv, A, b, geo, wdy, wdx, cfg.sigma_spatial, cfg.sigma_color, min_var, device)
-    reg = tuple(torch.as_tensor(r, device=device) for r in regions)
+    rdy, rdx, rcount = (torch.as_tensor(r, device=device) for r in regions)
     d = torch.as_tensor(depth, dtype=torch.float32, device=device).contiguous()
     n = torch.as_tensor(normal, dtype=torch.float32, device=device).contiguous()
     vcost, cost = score(m, d, n, cfg.fallback_k)
@@ -457,7 +476,7 @@ def run_stage(
                 colour, it, key, inv_near, inv_far, perturb,
                 good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
             )  # fmt: skip
-            checker_pass(m, reg, d, n, vcost, cost, nviews, pp)  # type: ignore[arg-type]
+            checker_pass(m, (rdy, rdx, rcount), d, n, vcost, cost, nviews, pp)
         perturb *= 0.5
 
     def back(t: Tensor, dtype=np.float64) -> np.ndarray:
