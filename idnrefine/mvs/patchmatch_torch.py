@@ -20,16 +20,28 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-if TYPE_CHECKING:
-    from idnrefine.mvs.patchmatch import PatchMatchConfig
-
 Tensor = torch.Tensor
+
+
+class StageConfig(Protocol):
+    """The fields of :class:`~idnrefine.mvs.patchmatch.PatchMatchConfig` a stage reads (a protocol:
+    this module does not import the driver's, which imports this one)."""
+
+    sigma_spatial: float
+    sigma_color: float
+    good_threshold: float
+    bad_threshold: float
+    n_good: int
+    n_bad: int
+    beta: float
+    fallback_k: int
+
 
 #: cost of a hypothesis a source cannot judge (as ``patchmatch.MAX_COST``)
 MAX_COST = 2.0
@@ -448,7 +460,7 @@ def run_stage(
     depth: np.ndarray,
     normal: np.ndarray,
     *,
-    cfg: PatchMatchConfig,
+    cfg: StageConfig,
     iterations: int,
     key: int,
     inv_near: float,
