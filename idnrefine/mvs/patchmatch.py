@@ -752,12 +752,24 @@ def _random_planes(h, w, kinv, inv_near, inv_far, key, device, use_torch):
     return depth, normal
 
 
+def _passes(cfg: PatchMatchConfig, iterations: int, perturb: float) -> list[tuple[int, int, float, float]]:
+    """A stage's red-black half-iterations, the one schedule of both back ends: ``(iteration,
+    colour, good threshold, perturbation)``; the threshold tightens as ``exp(-it^2 / 90)`` (ACMH),
+    the perturbation halves per iteration."""
+    out = []
+    for it in range(iterations):
+        good = cfg.good_threshold * math.exp(-(it * it) / 90.0)
+        out += [(it, 0, good, perturb), (it, 1, good, perturb)]
+        perturb *= 0.5
+    return out
+
+
 def _numba_stage(
     ref, srcs, kinv, A, b, geo, wdy, wdx, regions, depth, normal,
-    *, cfg, iterations, key, inv_near, inv_far, perturb, min_var, device,
+    *, cfg, passes, key, inv_near, inv_far, min_var, device,
 ):  # fmt: skip
-    """One stage on the numba kernels: score the start planes, then ``iterations`` red-black
-    iterations. Returns ``depth, normal, cost, nviews`` (as :func:`patchmatch_torch.run_stage`)."""
+    """One stage on the numba kernels: score the start planes, then the half-iterations of
+    :func:`_passes`. Returns ``depth, normal, cost, nviews`` (as :func:`patchmatch_torch.run_stage`)."""
     sh, sw = ref.shape
     s = srcs.shape[0]
     rdy, rdx, rcount = regions
@@ -769,16 +781,13 @@ def _numba_stage(
     _score_kernel(
         ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, depth, normal, cfg.fallback_k, vcost, cost, nviews
     )  # fmt: skip
-    for it in range(iterations):
-        good = cfg.good_threshold * math.exp(-(it * it) / 90.0)
-        for colour in (0, 1):
-            _pass_kernel(
-                ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, rdy, rdx, rcount,
-                depth, normal, vcost, cost, nviews,
-                colour, it, key, inv_near, inv_far, perturb,
-                good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
-            )  # fmt: skip
-        perturb *= 0.5
+    for it, colour, good, perturb in passes:
+        _pass_kernel(
+            ref, srcs, A, b, kinv, wts, stats, geo, wdy, wdx, rdy, rdx, rcount,
+            depth, normal, vcost, cost, nviews,
+            colour, it, key, inv_near, inv_far, perturb,
+            good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
+        )  # fmt: skip
     return depth, normal, cost, nviews
 
 
@@ -873,8 +882,8 @@ def patch_match(
         run = _torch_stage if use_torch else _numba_stage
         depth, normal, cost, nviews = run(
             ref, srcs, kinv, A, b, geo, wdy, wdx, (rdy, rdx, rcount), depth, normal,
-            cfg=cfg, iterations=stage.iterations, key=key, inv_near=inv_near, inv_far=inv_far,
-            perturb=perturb, min_var=MIN_NCC_VAR, device=dev,
+            cfg=cfg, passes=_passes(cfg, stage.iterations, perturb), key=key, inv_near=inv_near,
+            inv_far=inv_far, min_var=MIN_NCC_VAR, device=dev,
         )  # fmt: skip
     assert depth is not None and normal is not None
     if depth.shape != (h, w):  # the last stage below full resolution

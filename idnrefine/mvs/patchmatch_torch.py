@@ -35,7 +35,6 @@ class StageConfig(Protocol):
 
     sigma_spatial: float
     sigma_color: float
-    good_threshold: float
     bad_threshold: float
     n_good: int
     n_bad: int
@@ -461,16 +460,16 @@ def run_stage(
     normal: np.ndarray,
     *,
     cfg: StageConfig,
-    iterations: int,
+    passes: list[tuple[int, int, float, float]],
     key: int,
     inv_near: float,
     inv_far: float,
-    perturb: float,
     min_var: float,
     device: torch.device,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """One stage of :func:`~idnrefine.mvs.patchmatch.patch_match` on ``device``: score the start
-    planes, then ``iterations`` red-black iterations. Arrays as the numba kernels take them.
+    planes, then the red-black half-iterations ``passes`` (``(iteration, colour, good threshold,
+    perturbation)``, the driver's schedule). Arrays as the numba kernels take them.
 
     Returns:
         numpy ``depth (H, W)``, ``normal (H, W, 3)`` float64, ``cost (H, W)``, ``nviews (H, W)`` int64.
@@ -481,15 +480,12 @@ def run_stage(
     n = torch.as_tensor(normal, dtype=torch.float32, device=device).contiguous()
     vcost, cost = score(m, d, n, cfg.fallback_k)
     nviews = torch.zeros(d.shape, dtype=torch.int64, device=device)
-    for it in range(iterations):
-        good = cfg.good_threshold * math.exp(-(it * it) / 90.0)
-        for colour in (0, 1):
-            pp = PassParams(
-                colour, it, key, inv_near, inv_far, perturb,
-                good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
-            )  # fmt: skip
-            checker_pass(m, (rdy, rdx, rcount), d, n, vcost, cost, nviews, pp)
-        perturb *= 0.5
+    for it, colour, good, perturb in passes:
+        pp = PassParams(
+            colour, it, key, inv_near, inv_far, perturb,
+            good, cfg.bad_threshold, cfg.n_good, cfg.n_bad, cfg.beta, cfg.fallback_k,
+        )  # fmt: skip
+        checker_pass(m, (rdy, rdx, rcount), d, n, vcost, cost, nviews, pp)
 
     def back(t: Tensor, dtype=np.float64) -> np.ndarray:
         return t.cpu().numpy().astype(dtype)
