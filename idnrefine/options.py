@@ -217,6 +217,11 @@ class ConsistencyOptions:
             (``confidence.texture``): depth matched on a texture-less patch is a guess. Dense
             maps only (sparse SfM points keep theirs). 0: off.
         texture_window: that window's side in pixels (odd).
+        normal_window: the output normals are averaged, weighted by the output confidence and
+            guided by the grey image, over a box of this fraction of the long image side, and
+            each pixel keeps its own normal in proportion to the solver's normal confidence
+            (``confidence.normal_filter``); 0: the solver's normals as they are.
+        normal_eps: that guided filter's regulariser (grey levels in [0, 1]).
     """
 
     tau: float = 0.02
@@ -231,6 +236,8 @@ class ConsistencyOptions:
     spread_window: float = 0.04
     texture_sigma: float = 4.0
     texture_window: int = 7
+    normal_window: float = 0.027
+    normal_eps: float = 1e-2
 
     def check(self) -> ConsistencyOptions:
         _at_least("tau", self.tau, 1e-9, integer=False)
@@ -245,6 +252,8 @@ class ConsistencyOptions:
         _at_least("texture_window", self.texture_window, 1)
         if self.texture_window % 2 == 0:
             raise _bad("texture_window", f"must be odd, got {self.texture_window!r}")
+        _within("normal_window", self.normal_window, 0.0, 1.0)
+        _at_least("normal_eps", self.normal_eps, 1e-9, integer=False)
         return self
 
 

@@ -17,6 +17,7 @@ import torch
 
 from idnrefine import geometry
 from idnrefine.confidence.hybrid import view_confidence
+from idnrefine.confidence.normal_filter import filter_normals
 from idnrefine.confidence.spread import spread_confidence
 from idnrefine.confidence.texture import texture_confidence
 from idnrefine.errors import IdnError
@@ -149,6 +150,8 @@ def refine_view(
     depth, normal, conf_d = fill_nearest(depth, normal, conf_d)
     if opt.spread_tau > 0:  # errors gather where the output's depth changes (confidence.spread)
         conf_d = conf_d * spread_confidence(depth, opt.spread_window, opt.spread_tau)
+    if opt.normal_window > 0:  # the solver's untrusted normals are pixel noise (confidence.normal_filter)
+        normal = filter_normals(normal, view.image, view.K, conf_n, conf_d, opt.normal_window, opt.normal_eps)
     c_in = c_d[0, 0].cpu().numpy()
     stats = {
         "height": view.height,
