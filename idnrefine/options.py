@@ -222,6 +222,10 @@ class ConsistencyOptions:
             each pixel keeps its own normal in proportion to the solver's normal confidence
             (``confidence.normal_filter``); 0: the solver's normals as they are.
         normal_eps: that guided filter's regulariser (grey levels in [0, 1]).
+        points_tau: dense input with SfM points (a COLMAP workspace's sparse model): its pixels
+            more than this relative depth off the points densified by the solver are dropped, and
+            the points join the input where it has no depth or trusts its own less
+            (``confidence.points``); 0: the points are not used.
     """
 
     tau: float = 0.02
@@ -238,6 +242,7 @@ class ConsistencyOptions:
     texture_window: int = 7
     normal_window: float = 0.027
     normal_eps: float = 1e-2
+    points_tau: float = 0.3
 
     def check(self) -> ConsistencyOptions:
         _at_least("tau", self.tau, 1e-9, integer=False)
@@ -254,6 +259,7 @@ class ConsistencyOptions:
             raise _bad("texture_window", f"must be odd, got {self.texture_window!r}")
         _within("normal_window", self.normal_window, 0.0, 1.0)
         _at_least("normal_eps", self.normal_eps, 1e-9, integer=False)
+        _at_least("points_tau", self.points_tau, 0.0, integer=False)
         return self
 
 

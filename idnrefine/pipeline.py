@@ -331,8 +331,19 @@ def compute_view(
         d0 = np.asarray(target.depth)
         input_depth = cv2.resize(d0, (full.width, full.height), interpolation=cv2.INTER_NEAREST)
         raw = _raw_prediction(target, full)
+    points = None
+    if job.source.command == "colmap" and target.meta.get("input") == "dense" and job.consistency.points_tau > 0:
+        from idnrefine.io.colmap import sparse_depth
+
+        points = sparse_depth(target, scene)  # its sparse model checks a dense map (confidence.points)
     res: RefineResult = refine_view(
-        target, sources, consistency=job.consistency, solver=o.solver, device=o.device, max_memory_bytes=o.max_memory
+        target,
+        sources,
+        consistency=job.consistency,
+        solver=o.solver,
+        device=o.device,
+        max_memory_bytes=o.max_memory,
+        points=points,
     )
     up = upscale_result(res, target, full)
     stats = dict(res.stats)

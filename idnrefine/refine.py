@@ -18,6 +18,7 @@ import torch
 from idnrefine import geometry
 from idnrefine.confidence.hybrid import view_confidence
 from idnrefine.confidence.normal_filter import filter_normals
+from idnrefine.confidence.points import join_points, points_agreement
 from idnrefine.confidence.spread import spread_confidence
 from idnrefine.confidence.texture import texture_confidence
 from idnrefine.errors import IdnError
@@ -90,6 +91,7 @@ def refine_view(
     device: str | torch.device = "cpu",
     geometric: bool | None = None,
     max_memory_bytes: int | None = None,
+    points: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> RefineResult:
     """Hybrid confidence against ``sources``, then the depth-normal solver; the output confidence
     is the solver's times the refined depth's spread factor (``confidence.spread``).
@@ -105,6 +107,10 @@ def refine_view(
             (:func:`idnrefine.confidence.view_confidence`).
         max_memory_bytes: on CPU, solve in tiles within this many bytes
             (:func:`idnrefine.solver.tiling.solve_tiled`; views that fit are solved whole).
+        points: the view's SfM points as ``(depth, confidence)`` maps at its resolution
+            (:func:`idnrefine.io.colmap.sparse_depth`), or None. With ``consistency.points_tau > 0``
+            and dense input, the input is checked against the points densified by the solver and
+            the points join it (:mod:`idnrefine.confidence.points`).
     Returns:
         :class:`~idnrefine.records.RefineResult` at the view's resolution.
     """
@@ -121,6 +127,21 @@ def refine_view(
     if view.depth is None:
         raise IdnError(f"view {view.name} has no input depth")
     c_d, c_n, d, tau = _confidence(view, sources, opt, dev, geometric)
+    use_points = points is not None and opt.points_tau > 0 and view.meta.get("input") != "sparse"
+    n_points, points_rejected = 0, 0.0
+    if use_points:
+        assert points is not None
+        pd, pc = map_tensor(points[0], dev), map_tensor(points[1], dev)
+        n_points = int((pd > 0).sum())
+    if use_points and n_points > 0:
+        # the points alone, densified: an independent coarse depth of the view (confidence.points)
+        ref = solve(pd, None, map_tensor(view.image, dev), matrix_tensor(view.K, dev), pc, None, sopt).depth
+        keep = points_agreement(d, ref.to(d), opt.points_tau)
+        had = (d > 0) & (c_d > 0)
+        points_rejected = float(((keep == 0) & had).sum()) / max(1, int(had.sum()))
+        c_d = c_d * keep
+        c_n = None if c_n is None else c_n * keep
+        d, c_d = join_points(d, c_d, pd.to(d), pc.to(c_d))
     n = None if view.normal is None else map_tensor(view.normal, dev)
     img = map_tensor(view.image, dev)
     K = matrix_tensor(view.K, dev)
@@ -164,6 +185,8 @@ def refine_view(
         "rejected": float(np.mean(c_in[valid_in] < 0.1)) if valid_in.any() else 0.0,
         "mean_confidence": float(conf_d.mean()),
         "sources": [s.name for s in sources],
+        "points": n_points,
+        "points_rejected": points_rejected,
         "seconds_confidence": round(t1 - t0, 4),
         "seconds_solve": round(t2 - t1, 4),
         "seconds": round(time.perf_counter() - t0, 4),
