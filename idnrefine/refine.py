@@ -18,12 +18,13 @@ import torch
 from idnrefine import geometry
 from idnrefine.confidence.hybrid import view_confidence
 from idnrefine.confidence.normal_filter import filter_normals
-from idnrefine.confidence.points import join_points, points_agreement
+from idnrefine.confidence.points import REFERENCE_SHRINK, join_points, points_agreement
 from idnrefine.confidence.spread import spread_confidence
 from idnrefine.confidence.texture import texture_confidence
 from idnrefine.errors import IdnError
 from idnrefine.options import COLMAP_CONSISTENCY, RUN_SOLVER, ConsistencyOptions, SolverOptions
 from idnrefine.records import RefineResult, View
+from idnrefine.resample import downscale_view
 from idnrefine.tensors import map_tensor, matrix_tensor, resolve_device
 
 
@@ -134,8 +135,24 @@ def refine_view(
         pd, pc = map_tensor(points[0], dev), map_tensor(points[1], dev)
         n_points = int((pd > 0).sum())
     if use_points and n_points > 0:
-        # the points alone, densified: an independent coarse depth of the view (confidence.points)
-        ref = solve(pd, None, map_tensor(view.image, dev), matrix_tensor(view.K, dev), pc, None, sopt).depth
+        # the points alone, densified at a quarter of the size: an independent coarse depth of the
+        # view (confidence.points)
+        assert points is not None
+        small = downscale_view(
+            dataclasses.replace(view, depth=points[0], confidence=points[1], normal=None),
+            max(1, max(view.height, view.width) // REFERENCE_SHRINK),
+        )
+        ref_small = solve(
+            map_tensor(small.depth, dev),
+            None,
+            map_tensor(small.image, dev),
+            matrix_tensor(small.K, dev),
+            map_tensor(small.confidence, dev),
+            None,
+            sopt,
+        ).depth
+        ref_np = ref_small[0, 0].float().cpu().numpy()
+        ref = map_tensor(cv2.resize(ref_np, (view.width, view.height), interpolation=cv2.INTER_NEAREST), dev)
         keep = points_agreement(d, ref.to(d), opt.points_tau)
         had = (d > 0) & (c_d > 0)
         points_rejected = float(((keep == 0) & had).sum()) / max(1, int(had.sum()))

@@ -21,6 +21,12 @@ import torch
 
 Tensor = torch.Tensor
 
+#: the points are densified at 1/4 of the view's size (long side), brought back by nearest
+#: upsampling: a 30 % check needs no detail, and it costs a sixteenth of a full-size solve (tuning
+#: split, SGBM filtered / speckled: full size 0.071 / 0.923 and 0.071 / 0.921, 1/2 0.071 / 0.923 and
+#: 0.072 / 0.921, 1/4 0.071 / 0.922 and 0.071 / 0.922)
+REFERENCE_SHRINK = 4
+
 
 def points_agreement(depth: Tensor, reference: Tensor, tau: float) -> Tensor:
     """1 where ``|z - z_ref| <= tau z`` or either depth is missing, else 0.
