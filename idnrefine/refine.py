@@ -8,8 +8,9 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
+from typing import Any
 
 import cv2
 import numpy as np
@@ -83,6 +84,50 @@ def _confidence(
     return c_d, c_n, d, conf.tau
 
 
+def _check_with_points(
+    view: View,
+    points: tuple[np.ndarray, np.ndarray],
+    d: torch.Tensor,
+    c_d: torch.Tensor,
+    c_n: torch.Tensor | None,
+    tau: float,
+    solve: Callable[..., Any],
+    sopt: SolverOptions,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None, int, float]:
+    """The input checked against the view's SfM points and joined by them (confidence.points).
+
+    Returns ``d, c_d, c_n``, the number of points and the share of the input's trusted pixels
+    the points contradicted; the input unchanged where the view has no points."""
+    dev = d.device
+    pd, pc = map_tensor(points[0], dev), map_tensor(points[1], dev)
+    n_points = int((pd > 0).sum())
+    if n_points == 0:
+        return d, c_d, c_n, 0, 0.0
+    # the points alone, densified at a quarter of the size: an independent coarse depth of the view
+    small = downscale_view(
+        dataclasses.replace(view, depth=points[0], confidence=points[1], normal=None),
+        max(1, max(view.height, view.width) // REFERENCE_SHRINK),
+    )
+    ref_small = solve(
+        map_tensor(small.depth, dev),
+        None,
+        map_tensor(small.image, dev),
+        matrix_tensor(small.K, dev),
+        map_tensor(small.confidence, dev),
+        None,
+        sopt,
+    ).depth
+    ref_np = ref_small[0, 0].float().cpu().numpy()
+    ref = map_tensor(cv2.resize(ref_np, (view.width, view.height), interpolation=cv2.INTER_NEAREST), dev)
+    keep = points_agreement(d, ref.to(d), tau)
+    had = (d > 0) & (c_d > 0)
+    rejected = float(((keep == 0) & had).sum()) / max(1, int(had.sum()))
+    c_d = c_d * keep
+    c_n = None if c_n is None else c_n * keep
+    d, c_d = join_points(d, c_d, pd.to(d), pc.to(c_d))
+    return d, c_d, c_n, n_points, rejected
+
+
 def refine_view(
     view: View,
     sources: Sequence[View],
@@ -128,37 +173,10 @@ def refine_view(
     if view.depth is None:
         raise IdnError(f"view {view.name} has no input depth")
     c_d, c_n, d, tau = _confidence(view, sources, opt, dev, geometric)
-    use_points = points is not None and opt.points_tau > 0 and view.meta.get("input") != "sparse"
     n_points, points_rejected = 0, 0.0
-    if use_points:
-        assert points is not None
-        pd, pc = map_tensor(points[0], dev), map_tensor(points[1], dev)
-        n_points = int((pd > 0).sum())
-    if use_points and n_points > 0:
-        # the points alone, densified at a quarter of the size: an independent coarse depth of the
-        # view (confidence.points)
-        assert points is not None
-        small = downscale_view(
-            dataclasses.replace(view, depth=points[0], confidence=points[1], normal=None),
-            max(1, max(view.height, view.width) // REFERENCE_SHRINK),
-        )
-        ref_small = solve(
-            map_tensor(small.depth, dev),
-            None,
-            map_tensor(small.image, dev),
-            matrix_tensor(small.K, dev),
-            map_tensor(small.confidence, dev),
-            None,
-            sopt,
-        ).depth
-        ref_np = ref_small[0, 0].float().cpu().numpy()
-        ref = map_tensor(cv2.resize(ref_np, (view.width, view.height), interpolation=cv2.INTER_NEAREST), dev)
-        keep = points_agreement(d, ref.to(d), opt.points_tau)
-        had = (d > 0) & (c_d > 0)
-        points_rejected = float(((keep == 0) & had).sum()) / max(1, int(had.sum()))
-        c_d = c_d * keep
-        c_n = None if c_n is None else c_n * keep
-        d, c_d = join_points(d, c_d, pd.to(d), pc.to(c_d))
+    if points is not None and opt.points_tau > 0 and view.meta.get("input") != "sparse":
+        checked = _check_with_points(view, points, d, c_d, c_n, opt.points_tau, solve, sopt)
+        d, c_d, c_n, n_points, points_rejected = checked
     n = None if view.normal is None else map_tensor(view.normal, dev)
     img = map_tensor(view.image, dev)
     K = matrix_tensor(view.K, dev)
