@@ -7,11 +7,14 @@ visits a pixel's 16 neighbours once and keeps every sum in row buffers that stay
 * **CPU**: numba, ``prange`` over rows. Per row, neighbours outer and pixels inner, on 0-based
   1-D row slices, branch-free (selects): LLVM vectorises these loops (AVX2/AVX-512). Indexing a
   2-D array with a signed ``x + dx`` made numba emit a negative-index wrap-around test per load,
-  which kept the loops scalar (4.7x slower, measured). The neighbour loops compute in the maps'
-  dtype, as the torch reference does; per-pixel prologues and epilogues (the 2x2 solve) in
-  float64. Float32 results agree with the float32 torch path to ~1e-5 (normals: a few
-  ill-conditioned fits per image flip in either implementation, ``tests/test_fast_level.py``),
-  float64 to rounding.
+  which kept the loops scalar (4.7x slower, measured). The neighbour loops and the per-pixel
+  epilogues (the D-step's means, the N-step's 2x2 solve) compute in the maps' dtype, as the torch
+  reference does (float64 epilogues were a third of the N-step's time at 4 MP); the rays in
+  float64, from float column numbers (AVX2 converts no 4 int64 to doubles: an ``x`` in the
+  arithmetic kept those loops scalar). ``exp`` is a polynomial LLVM vectorises (:func:`_exp`),
+  multiply-adds may fuse (``fastmath={"contract"}``: rounding only). Float32 results agree with
+  the float32 torch path to ~1e-5 (normals: a few ill-conditioned fits per image flip in either
+  implementation, ``tests/test_fast_level.py``), float64 to rounding.
 * **CUDA**: Triton (:mod:`idnrefine.solver.fast_triton`), the same maths per pixel block, for the
   D- and N-steps; the pyramid's pooling and upsampling stay in torch on the GPU.
 
@@ -84,7 +87,7 @@ except Exception:  # pragma: no cover - exercised only without numba
     prange = range  # type: ignore[misc]
 
 
-def jit_kernel(fn, *, fastmath: bool = False):
+def jit_kernel(fn, *, fastmath: bool | set[str] = False):
     """``njit(parallel=True, fastmath=fastmath, cache=True)``; without caching where no cache dir is
     writable. The solver's kernels and ``mvs.patchmatch``'s (``fastmath=True``) both use it.
 
@@ -118,6 +121,13 @@ def _weight(a):
     return a
 
 
+def _exp(x):
+    """``exp(x)`` for ``x <= 0`` (float64, within 2 ulp of ``math.exp``; 0 below -708). In the
+    kernels a polynomial that LLVM vectorises: numba's ``math.exp`` is a scalar libm call per
+    lane without SVML, which kept the affinity and upsampling loops scalar."""
+    return math.exp(x) if x >= -708.0 else 0.0
+
+
 def _store_weights(dst, vals, bits, tmp):
     """``dst[:] = vals``; bfloat16 (round to nearest even) where ``dst`` is ``uint16``, via the
     float32 row ``tmp`` (``bits``: ``tmp`` seen as ``uint32``)."""
@@ -143,6 +153,51 @@ if HAVE_NUMBA:
             return builder.bitcast(args[0], _ir.FloatType())
 
         return _nbt.float32(_nbt.uint32), codegen
+
+    @intrinsic
+    def _f64_bits(typingctx, x):
+        """The bits of the float64 ``x`` as an int64 (a bitcast)."""
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.IntType(64))
+
+        return _nbt.int64(_nbt.float64), codegen
+
+    @intrinsic
+    def _bits_f64(typingctx, u):
+        """The float64 whose bits are the int64 ``u`` (a bitcast)."""
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.DoubleType())
+
+        return _nbt.float64(_nbt.int64), codegen
+
+    @overload(_exp, inline="always")
+    def _exp_ov(x):
+        def vexp(x):
+            # 2^n p(r), n = round(x / ln 2) by the 1.5 * 2^52 shifter (its low bits hold n, so
+            # 2^n is a shift of them: no float-int conversion, which AVX2 lacks for 4 doubles)
+            xc = max(x, -708.0)
+            kd = xc * 1.4426950408889634 + 6755399441055744.0
+            n = kd - 6755399441055744.0
+            r = (xc - n * 0.6931471803691238) - n * 1.9082149292705877e-10
+            p = 1.0 / 479001600.0
+            p = p * r + 1.0 / 39916800.0
+            p = p * r + 1.0 / 3628800.0
+            p = p * r + 1.0 / 362880.0
+            p = p * r + 1.0 / 40320.0
+            p = p * r + 1.0 / 5040.0
+            p = p * r + 1.0 / 720.0
+            p = p * r + 1.0 / 120.0
+            p = p * r + 1.0 / 24.0
+            p = p * r + 1.0 / 6.0
+            p = p * r + 0.5
+            p = p * r + 1.0
+            p = p * r + 1.0
+            scale = _bits_f64((_f64_bits(kd) + np.int64(1023)) << np.int64(52))
+            return scale * p if x >= -708.0 else 0.0
+
+        return vexp
 
     @overload(_weight, inline="always")
     def _weight_ov(a):
@@ -205,7 +260,7 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                             t = np.float64(A[i]) - np.float64(B[i])
                             d2[i] += t * t
                 for i in range(n):
-                    vals[i] = math.exp(spatial - min(d2[i] / sigma_color, cap))
+                    vals[i] = _exp(spatial - min(d2[i] / sigma_color, cap))
                 for i in range(n, w):
                     vals[i] = 0.0
                 _store_weights(out[ch_out, y], vals, bits, tmp)
@@ -281,8 +336,8 @@ def _d_kernel(
     Per row, neighbours outer and pixels inner: the inner loop streams contiguous 0-based row
     slices without bounds tests (each neighbour's valid x-range is cut in advance) and without
     branches (selects), so LLVM vectorises it; per-pixel sums live in row buffers that stay in L1.
-    The neighbour loop computes in the maps' dtype (like the torch reference); the per-pixel
-    prologue and epilogue in float64.
+    The neighbour loop and the epilogue compute in the maps' dtype (like the torch reference); the
+    prologue's rays in float64.
     """
     h, w = depth.shape
     nk = dys.shape[0]
@@ -303,6 +358,12 @@ def _d_kernel(
     bl = cst[4]
     inv_full = cst[6]
     one = cst[5]
+    cst2 = np.empty(3, dt)
+    cst2[0] = 0.1
+    cst2[1] = decay
+    cst2[2] = conf_eps
+    tenth, dec, ceps = cst2[0], cst2[1], cst2[2]
+    xs = np.arange(w).astype(np.float64)
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
         rx = np.empty(w, dt)
@@ -317,20 +378,31 @@ def _d_kernel(
         fb_den = np.zeros(w, dt)
         fb_vouch = np.zeros(w, dt)
         step = np.empty(3, dt)
-        holes = False
+        DR = depth[y]
+        CDR = cd[y]
+        ADR = ad[y]
+        ACR = ac[y]
+        c0 = kinv[0, 1] * y + kinv[0, 2]
+        c1 = kinv[1, 1] * y + kinv[1, 2]
+        c2 = kinv[2, 1] * y + kinv[2, 2]
+        n_holes = 0
+        # row slices and float columns (an int-to-float per lane does not vectorise): this loop
+        # vectorises; the same float64 arithmetic as per pixel
         for x in range(w):
-            holes |= depth[y, x] <= 0.0
-            qx = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
-            qy = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
-            qz = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
+            n_holes += 1 if DR[x] <= 0.0 else 0
+            fx = xs[x]
+            qx = kinv[0, 0] * fx + c0
+            qy = kinv[1, 0] * fx + c1
+            qz = kinv[2, 0] * fx + c2
             rx[x] = qx
             ry[x] = qy
             rz[x] = qz
             lim[x] = -plane_eps * math.sqrt(max(qx * qx + qy * qy + qz * qz, 1e-20))
-            a_c = alpha * np.float64(ac[y, x])
-            a_d = np.float64(ad[y, x])
-            num[x] = a_c * ((1.0 / a_d if a_d > 0.0 else 0.0) if inverse else a_d)
+            a_c = alpha * np.float64(ACR[x])
+            a_d = np.float64(ADR[x])
+            num[x] = a_c * ((1.0 / (a_d if a_d > 0.0 else 1.0) if a_d > 0.0 else 0.0) if inverse else a_d)
             den[x] = a_c
+        holes = n_holes > 0
         for k in range(nk):
             exists, dx, yj, x0, x1, c, ay, ao = _span(k, y, h, w, dys, dxs, ach, aat)
             if not exists:
@@ -373,10 +445,13 @@ def _d_kernel(
                 e_pd = pnum * (one - b) + b * pd
                 cw = CD[i] * g * a
                 wv = cw if ok else zero
-                if inverse:  # loop-invariant: LLVM unswitches it; 1 / (d_j eff) = pd / (d_j eff pd)
-                    val = (pd if ok else one) / (d_j * e_pd if ok else one)
-                else:
-                    val = d_j * e_pd / pd
+                # one division for both means: LLVM does not unswitch the loop-invariant
+                # ``inverse`` but if-converts it, so two divisions per neighbour and pixel were
+                # executed (from the IR); 1 / (d_j eff) = pd / (d_j eff pd)
+                dep = d_j * e_pd
+                nu = (pd if ok else one) if inverse else dep
+                de = (dep if ok else one) if inverse else pd
+                val = nu / de
                 NUM[i] += wv * val
                 DEN[i] += wv
                 VO[i] += CD[i] * a if wv > zero else zero
@@ -402,34 +477,35 @@ def _d_kernel(
                     FD[i] += fb
                     FV[i] += CD[i] * a if fb > zero else zero
         # epilogue without branches (selects; a discarded division by 0 is harmless under
-        # error_model="numpy"), so that it vectorises too
+        # error_model="numpy"), so that it vectorises too; in the maps' dtype (8 lanes, not 4)
         for x in range(w):
-            d_i = np.float64(depth[y, x])
-            nm = np.float64(num[x])
-            dn = np.float64(den[x])
-            fn = np.float64(fb_num[x])
-            fd = np.float64(fb_den[x])
+            d_i = DR[x]
+            nm = num[x]
+            dn = den[x]
+            fn = fb_num[x]
+            fd = fb_den[x]
             if inverse:  # weights over weighted inverse depths
                 nm, dn, fn, fd = dn, nm, fd, fn
-            tt = np.float64(total[x])
-            has = (dn > 0.0) & (nm > 0.0) if inverse else dn > 0.0
-            use_fb = (has ^ True) & (d_i <= 0.0) & (fd > 0.0)
-            new = nm / (dn if has else 1.0) if has else d_i
-            new = fn / (fd if use_fb else 1.0) if use_fb else new
-            v = 0.1 * np.float64(fb_vouch[x]) if use_fb else np.float64(vouch[x])
-            sup = v / (tt if tt > 0.0 else 1.0) if tt > 0.0 else 0.0
-            sup = decay * min(max(sup, 0.0), 1.0)
-            c_i = np.float64(cd[y, x])
-            # store first, then test the stored value: has_depth is "depth > 0" of the map
+            tt = total[x]
+            has = (dn > zero) & (nm > zero) if inverse else dn > zero
+            use_fb = (has ^ True) & (d_i <= zero) & (fd > zero)
+            new = nm / (dn if has else one) if has else d_i
+            new = fn / (fd if use_fb else one) if use_fb else new
+            v = tenth * fb_vouch[x] if use_fb else vouch[x]
+            sup = v / (tt if tt > zero else one) if tt > zero else zero
+            sup = dec * min(max(sup, zero), one)
+            c_i = CDR[x]
+            kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
             out_d[y, x] = new
-            kept = max(c_i, max(sup, conf_eps)) if sup > 0.0 else c_i
-            out_cd[y, x] = kept if out_d[y, x] > 0 else 0.0
+            # has_depth is "depth > 0" of the stored map
+            out_cd[y, x] = kept if new > zero else zero
 
 
-def _slopes(nx, ny, nz, limit):
-    """``geometry.normal_to_slopes`` for one normal."""
-    nz = (-1e-6 if nz < 0 else 1e-6) if abs(nz) <= 1e-6 else nz
-    r = -1.0 / nz
+def _slopes_t(nx, ny, nz, limit, tiny, one):
+    """``geometry.normal_to_slopes`` for one normal, in the dtype of its arguments (``tiny`` = 1e-6,
+    ``one`` = 1 in that dtype)."""
+    nz = (-tiny if nz < 0 else tiny) if abs(nz) <= tiny else nz
+    r = -one / nz
     return min(max(nx * r, -limit), limit), min(max(ny * r, -limit), limit)
 
 
@@ -461,13 +537,30 @@ def _n_kernel(
     ignored, ``normal`` holding the fallback): ``cn`` becomes the fit's support.
 
     Loop structure as :func:`_d_kernel`: the weighted moment sums of the plane fit in row buffers
-    (maps' dtype), the 2x2 solve per pixel in float64 and without branches.
+    (maps' dtype), the 2x2 solve per pixel in the maps' dtype too and without branches.
     """
     h, w = depth.shape
     nk = dys.shape[0]
     dt = depth.dtype
+    xs = np.arange(w).astype(dt)  # column numbers as floats (int64-to-float does not vectorise)
+    xs64 = np.arange(w).astype(np.float64)
     for y_ in prange(h):
         y = np.int64(y_)
+        # constants in the maps' dtype: a Python float would promote a float32 loop to float64
+        cst = np.empty(17, dt)
+        cst[0] = 0.0
+        cst[1] = 1.0
+        cst[2] = 2.0
+        cst[3] = limit
+        cst[4] = 1e-6
+        cst[5] = alpha
+        cst[6] = decay
+        cst[7] = rel_eps
+        cst[8] = fit_spread
+        cst[9] = conf_eps
+        cst[10] = math.inf
+        zero, one, two, lim, tiny, alp, dec = cst[0], cst[1], cst[2], cst[3], cst[4], cst[5], cst[6]
+        rel, fsp, ceps, inf = cst[7], cst[8], cst[9], cst[10]
         rx = np.empty(w, dt)
         ry = np.empty(w, dt)
         rz = np.empty(w, dt)
@@ -482,11 +575,16 @@ def _n_kernel(
         sw = np.zeros(w, dt)
         total = np.zeros(w, dt)
         step = np.empty(3, dt)
-        for x in range(w):
-            d_i = np.float64(depth[y, x])
-            rx[x] = kinv[0, 0] * x + kinv[0, 1] * y + kinv[0, 2]
-            ry[x] = kinv[1, 0] * x + kinv[1, 1] * y + kinv[1, 2]
-            rz[x] = kinv[2, 0] * x + kinv[2, 1] * y + kinv[2, 2]
+        DR = depth[y]
+        q0 = kinv[0, 1] * y + kinv[0, 2]
+        q1 = kinv[1, 1] * y + kinv[1, 2]
+        q2 = kinv[2, 1] * y + kinv[2, 2]
+        for x in range(w):  # float columns: an int-to-float per lane does not vectorise
+            d_i = np.float64(DR[x])
+            fx = xs64[x]
+            rx[x] = kinv[0, 0] * fx + q0
+            ry[x] = kinv[1, 0] * fx + q1
+            rz[x] = kinv[2, 0] * fx + q2
             sc = focal / (d_i if d_i > 0.0 else 1.0)
             scale[x] = sc
             dscale[x] = d_i * sc  # focal, or 0 without depth
@@ -544,72 +642,71 @@ def _n_kernel(
         AN2 = an[2, y]
         ANC = anc[y]
         CDR = cd[y]
-        DR = depth[y]
         CNR = cn[y]
         o0 = np.empty(w, dt)
         o1 = np.empty(w, dt)
         o2 = np.empty(w, dt)
         oc = np.empty(w, dt)
-        k00 = kinv[0, 0]
-        k10 = kinv[1, 0]
-        k20 = kinv[2, 0]
-        c0 = kinv[0, 1] * y + kinv[0, 2]
-        c1 = kinv[1, 1] * y + kinv[1, 2]
-        c2 = kinv[2, 1] * y + kinv[2, 2]
+        # the 2x2 solve in the maps' dtype: in float64 it was half of the N-step's time at 4 MP
+        # (4-wide divisions and a square root per pixel); the float32 torch reference solves in
+        # float32 too. Constants in that dtype (a Python float would promote the loop)
+        cst[11] = kinv[0, 0]
+        cst[12] = kinv[1, 0]
+        cst[13] = kinv[2, 0]
+        cst[14] = kinv[0, 1] * y + kinv[0, 2]
+        cst[15] = kinv[1, 1] * y + kinv[1, 2]
+        cst[16] = kinv[2, 1] * y + kinv[2, 2]
+        k00, k10, k20, c0, c1, c2 = cst[11], cst[12], cst[13], cst[14], cst[15], cst[16]
         for x in range(w):
-            d_i = np.float64(DR[x])
-            valid = d_i > 0.0
-            fx = np.float64(x)
+            d_i = DR[x]
+            valid = d_i > zero
+            fx = xs[x]
             ux = k00 * fx + c0
             uy = k10 * fx + c1
             uz = k20 * fx + c2
-            m11 = np.float64(s11[x])
-            m12 = np.float64(s12[x])
-            m22 = np.float64(s22[x])
-            m1 = np.float64(t1[x])
-            m2 = np.float64(t2[x])
-            mzz = np.float64(szz[x])
-            a_hat, b_hat = _slopes(np.float64(AN0[x]), np.float64(AN1[x]), np.float64(AN2[x]), limit)
-            prior = alpha * np.float64(ANC[x])
-            ci = (1.0 if fit else np.float64(CDR[x])) if valid else 0.0
+            m11 = s11[x]
+            m12 = s12[x]
+            m22 = s22[x]
+            m1 = t1[x]
+            m2 = t2[x]
+            mzz = szz[x]
+            a_hat, b_hat = _slopes_t(AN0[x], AN1[x], AN2[x], lim, tiny, one)
+            prior = alp * ANC[x]
+            ci = (one if fit else CDR[x]) if valid else zero
             a11 = prior + ci * m11
             a12 = ci * m12
             a22 = prior + ci * m22
             b1 = prior * a_hat + ci * m1
             b2 = prior * b_hat + ci * m2
             s = a11 + a22
-            good = valid & (s > 0.0) & (abs(s) < math.inf)
-            r = 1.0 / (s if good else 1.0)
-            a11 *= r
-            a12 *= r
-            a22 *= r
-            b1 *= r
-            b2 *= r
+            good = valid & (s > zero) & (abs(s) < inf)
             det = a11 * a22 - a12 * a12
-            good = good & (det > rel_eps) & (abs(det) < math.inf)
-            rd = 1.0 / (det if good else 1.0)
-            sa = min(max((a22 * b1 - a12 * b2) * rd, -limit), limit)
-            sb = min(max((a11 * b2 - a12 * b1) * rd, -limit), limit)
-            inv = 1.0 / math.sqrt(sa * sa + sb * sb + 1.0)
-            flip = (sa * ux + sb * uy - uz) > 0.0  # orient_to_camera
+            # det of the trace-normalised system > rel_eps, without dividing by the trace first
+            good = good & (det > rel * s * s) & (abs(det) < inf)
+            rd = one / (det if good else one)
+            sa = min(max((a22 * b1 - a12 * b2) * rd, -lim), lim)
+            sb = min(max((a11 * b2 - a12 * b1) * rd, -lim), lim)
+            inv = one / math.sqrt(sa * sa + sb * sb + one)
+            flip = (sa * ux + sb * uy - uz) > zero  # orient_to_camera
             inv = -inv if flip else inv
-            v0 = sa * inv if good else np.float64(N0[x])
-            v1 = sb * inv if good else np.float64(N1[x])
-            v2 = -inv if good else np.float64(N2[x])
+            v0 = sa * inv if good else N0[x]
+            v1 = sb * inv if good else N1[x]
+            v2 = -inv if good else N2[x]
             o0[x] = v0
             o1[x] = v1
             o2[x] = v2
-            qa, qb = _slopes(np.float64(o0[x]), np.float64(o1[x]), np.float64(o2[x]), limit)
-            res = qa * qa * m11 + 2 * qa * qb * m12 + qb * qb * m22 - 2 * qa * m1 - 2 * qb * m2 + mzz
+            qa, qb = _slopes_t(v0, v1, v2, lim, tiny, one)
+            res = qa * qa * m11 + two * qa * qb * m12 + qb * qb * m22 - two * qa * m1 - two * qb * m2 + mzz
             spread = m11 + m22
-            q = 1.0 / (1.0 + max(res, 0.0) / ((spread if spread > 0.0 else 1.0) * fit_spread)) if spread > 0.0 else 0.0
-            tt = np.float64(total[x])
-            mean_j = np.float64(sw[x]) / (tt if tt > 0.0 else 1.0) if tt > 0.0 else 0.0
-            sup = decay * min(max(min(ci, mean_j) * q, 0.0), 1.0)
-            c_i = np.float64(CNR[x])
-            kept = max(c_i, max(sup, conf_eps)) if sup > 0.0 else c_i
-            support = min(max(mean_j * q, 0.0), 1.0) if good else 0.0
-            oc[x] = support if fit else (kept if valid else 0.0)
+            sfs = (spread if spread > zero else one) * fsp
+            q = sfs / (sfs + max(res, zero)) if spread > zero else zero  # 1 / (1 + res / sfs)
+            tt = total[x]
+            mean_j = sw[x] / (tt if tt > zero else one) if tt > zero else zero
+            sup = dec * min(max(min(ci, mean_j) * q, zero), one)
+            c_i = CNR[x]
+            kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
+            support = min(max(mean_j * q, zero), one) if good else zero
+            oc[x] = support if fit else (kept if valid else zero)
         N0[:] = o0
         N1[:] = o1
         N2[:] = o2
@@ -665,9 +762,30 @@ def _upsample_kernel(
         den_n = np.zeros(wf)
         wsum = np.zeros(wf)
         colour = np.empty(wf)
+        g_d = np.empty(wf)
+        g_cd = np.empty(wf)
+        g_cn = np.empty(wf)
+        g_0 = np.empty(wf)
+        g_1 = np.empty(wf)
+        g_2 = np.empty(wf)
+        g_j = np.empty(wf)
+        g_c = np.empty(wf)
         fy0 = kinv_f[0, 1] * y + kinv_f[0, 2]
         fy1 = kinv_f[1, 1] * y + kinv_f[1, 2]
         fy2 = kinv_f[2, 1] * y + kinv_f[2, 2]
+        # the fine rays once per row (not per tap; an int-to-float per lane does not vectorise)
+        f_x = np.empty(wf)
+        f_y = np.empty(wf)
+        f_z = np.empty(wf)
+        f_lim = np.empty(wf)
+        for x in range(wf):
+            fx = kinv_f[0, 0] * x + fy0
+            fyy = kinv_f[1, 0] * x + fy1
+            fz = kinv_f[2, 0] * x + fy2
+            f_x[x] = fx
+            f_y[x] = fyy
+            f_z[x] = fz
+            f_lim[x] = -plane_eps * math.sqrt(fx * fx + fyy * fyy + fz * fz)
         for oy in range(2):
             iy = v0 + oy
             wy = 1.0 - abs(vc - iy)
@@ -685,36 +803,44 @@ def _upsample_kernel(
             for ox in range(2):
                 IX = ixs[ox]
                 WX = wxs[ox]
+                # the tap's coarse values gathered into contiguous rows first, so that the loop
+                # below has no gathers and vectorises (with _exp) instead of running scalar
                 for x in range(wf):
+                    j = IX[x]
+                    g_d[x] = DC[j]
+                    g_cd[x] = CD[j]
+                    g_cn[x] = CN[j]
+                    g_0[x] = N0[j]
+                    g_1[x] = N1[j]
+                    g_2[x] = N2[j]
+                    g_j[x] = j
                     colour[x] = 0.0
                 for c in range(nch):
                     IF = imgf[c, y]
                     IC = imgc[c, iy]
                     for x in range(wf):
-                        t = np.float64(IF[x]) - np.float64(IC[IX[x]])
+                        g_c[x] = IC[IX[x]]
+                    for x in range(wf):
+                        t = np.float64(IF[x]) - g_c[x]
                         colour[x] += t * t
                 for x in range(wf):
-                    j = IX[x]
-                    d_g = np.float64(DC[j])
-                    wpos = wy * WX[x] * math.exp(-min(colour[x] / sigma_color, cap))
+                    d_g = g_d[x]
+                    wpos = wy * WX[x] * _exp(-min(colour[x] / sigma_color, cap))
                     wpos = wpos if d_g > 0.0 else 0.0
-                    gx = np.float64(N0[j])
-                    gy = np.float64(N1[j])
-                    gz = np.float64(N2[j])
-                    fj = np.float64(j)
+                    gx = g_0[x]
+                    gy = g_1[x]
+                    gz = g_2[x]
+                    fj = g_j[x]
                     pnum = (
                         gx * (kinv_c[0, 0] * fj + cy0) + gy * (kinv_c[1, 0] * fj + cy1) + gz * (kinv_c[2, 0] * fj + cy2)
                     )
-                    fx = kinv_f[0, 0] * x + fy0
-                    fyy = kinv_f[1, 0] * x + fy1
-                    fz = kinv_f[2, 0] * x + fy2
-                    pden = gx * fx + gy * fyy + gz * fz
-                    front = pden < -plane_eps * math.sqrt(fx * fx + fyy * fyy + fz * fz)
+                    pden = gx * f_x[x] + gy * f_y[x] + gz * f_z[x]
+                    front = pden < f_lim[x]
                     ratio = pnum / (pden if front else -1.0)
                     ok = front & (ratio > ratio_min) & (ratio < ratio_max)
                     d_p = d_g * ratio if ok else d_g
-                    c_d = np.float64(CD[j])
-                    c_n = np.float64(CN[j])
+                    c_d = g_cd[x]
+                    c_n = g_cn[x]
                     num_d[x] += wpos * c_d * d_p
                     den_d[x] += wpos * c_d
                     s0[x] += wpos * c_n * gx
@@ -835,13 +961,13 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg, nor
 
 
 if HAVE_NUMBA:
-    _slopes = njit(cache=True, inline="always", error_model="numpy")(_slopes)
+    _slopes_t = njit(cache=True, inline="always", error_model="numpy")(_slopes_t)
     _span = njit(cache=True, inline="always", error_model="numpy")(_span)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
     _affinity_nb = jit_kernel(_affinity_kernel)
-    _d_nb = jit_kernel(_d_kernel)
-    _n_nb = jit_kernel(_n_kernel)
+    _d_nb = jit_kernel(_d_kernel, fastmath={"contract"})
+    _n_nb = jit_kernel(_n_kernel, fastmath={"contract"})
     _upsample_nb = jit_kernel(_upsample_kernel)
     _downsample_nb = jit_kernel(_downsample_kernel)
 

@@ -41,6 +41,11 @@ Tensor = torch.Tensor
 #: confidences below this count as "no data" (keeps weight products out of float32 denormals)
 CONF_EPS = 1e-6
 
+#: from this many pixels on, freed heap pages go back to the OS between the stages of a numba
+#: solve (``fast.release_free_memory``): the peak memory of a 4 MP solve depends on it; below, the
+#: maps are small and the trim cost more than it saved (~1 ms a call in a CLI process, 5 a view)
+TRIM_PIXELS = 1 << 20
+
 
 @dataclass
 class SolveResult:
@@ -316,7 +321,9 @@ def solve_torch(
     b, _, h, w = depth.shape
     dtype = depth.dtype if depth.is_floating_point() else torch.float32
     depth = depth.to(dtype)
-    image = image.to(device=depth.device, dtype=dtype)
+    # contiguous once here: a channels-last image (a view of an HWC array) was copied by every
+    # kernel launch that read it (3 copies per 640x480 view, ~8 ms)
+    image = image.to(device=depth.device, dtype=dtype).contiguous()
     K = K.to(device=depth.device, dtype=dtype)
     if image.shape[0] != b or image.shape[-2:] != (h, w):
         raise ValueError(f"image {tuple(image.shape)} does not match depth {tuple(depth.shape)}")
@@ -341,7 +348,9 @@ def solve_torch(
     if fused:
         from idnrefine.solver import fast
 
-        down, release = fast.downsample_numba, fast.release_free_memory
+        down = fast.downsample_numba
+        if h * w >= TRIM_PIXELS:
+            release = fast.release_free_memory
     else:
         down = downsample
     release()  # _clean's temporaries: freed, not yet returned
