@@ -501,6 +501,100 @@ def _d_kernel(
             out_cd[y, x] = kept if new > zero else zero
 
 
+def _fit_terms(a, d_j, c_j, d_i, sc, g, rx, ry, rz, sx, sy, sz):
+    """Neighbour ``j``'s plane-fit weight ``c_j a`` and its offset ``(dp, dq, dz)`` from pixel ``i``
+    in pixel-footprint units: ``P_j - P_i = (d_j - d_i) r_j + d_i (r_j - r_i)``, no cancellation
+    of two nearly equal points (in float32 that cost ~5e-5 relative at f ~ 500 px)."""
+    e = (d_j - d_i) * sc
+    return c_j * a, e * (rx + sx) + g * sx, e * (ry + sy) + g * sy, e * (rz + sz) + g * sz
+
+
+def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
+    """Adds neighbour ``nb = (affinity channel, row, column offset, its row, dx, K^-1 (dx, dy, 0))``
+    of pixels ``[x0, x1)`` of the row to the plane-fit sums ``sums``; ``own``: the row's depth,
+    footprint scales and rays. 0-based 1-D row slices, so that the loop vectorises (:func:`_d_kernel`)."""
+    if x1 <= x0:
+        return
+    c, ay, ao, yj, dx, sx, sy, sz = nb
+    DIr, SCr, DSr, RXr, RYr, RZr = own
+    s11, s12, s22, t1, t2, szz, sw, total = sums
+    A = aff[c, ay, x0 + ao : x1 + ao]  # weights: _weight(A[i]) (bfloat16 or float)
+    DJ = depth[yj, x0 + dx : x1 + dx]
+    CD = cd[yj, x0 + dx : x1 + dx]
+    DI = DIr[x0:x1]
+    SC = SCr[x0:x1]
+    DS = DSr[x0:x1]
+    RX = RXr[x0:x1]
+    RY = RYr[x0:x1]
+    RZ = RZr[x0:x1]
+    S11 = s11[x0:x1]
+    S12 = s12[x0:x1]
+    S22 = s22[x0:x1]
+    T1 = t1[x0:x1]
+    T2 = t2[x0:x1]
+    SZZ = szz[x0:x1]
+    SW = sw[x0:x1]
+    TO = total[x0:x1]
+    for i in range(x1 - x0):
+        a = _weight(A[i])
+        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], DI[i], SC[i], DS[i], RX[i], RY[i], RZ[i], sx, sy, sz)
+        S11[i] += wk * dp * dp
+        S12[i] += wk * dp * dq
+        S22[i] += wk * dq * dq
+        T1[i] += wk * dp * dz
+        T2[i] += wk * dq * dz
+        SZZ[i] += wk * dz * dz
+        SW[i] += wk
+        TO[i] += a
+
+
+def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
+    """:func:`_fit_one` for two neighbours in one pass (the first's terms added first, as two passes)."""
+    c, ay, ao, yj, dx, sx, sy, sz = nb
+    c2, ay2, ao2, yj2, dx2, tx, ty, tz = nb2
+    DIr, SCr, DSr, RXr, RYr, RZr = own
+    s11, s12, s22, t1, t2, szz, sw, total = sums
+    A = aff[c, ay, x0 + ao : x1 + ao]
+    DJ = depth[yj, x0 + dx : x1 + dx]
+    CD = cd[yj, x0 + dx : x1 + dx]
+    A2 = aff[c2, ay2, x0 + ao2 : x1 + ao2]
+    DJ2 = depth[yj2, x0 + dx2 : x1 + dx2]
+    CD2 = cd[yj2, x0 + dx2 : x1 + dx2]
+    DI = DIr[x0:x1]
+    SC = SCr[x0:x1]
+    DS = DSr[x0:x1]
+    RX = RXr[x0:x1]
+    RY = RYr[x0:x1]
+    RZ = RZr[x0:x1]
+    S11 = s11[x0:x1]
+    S12 = s12[x0:x1]
+    S22 = s22[x0:x1]
+    T1 = t1[x0:x1]
+    T2 = t2[x0:x1]
+    SZZ = szz[x0:x1]
+    SW = sw[x0:x1]
+    TO = total[x0:x1]
+    for i in range(x1 - x0):
+        di = DI[i]
+        sci = SC[i]
+        gi = DS[i]
+        rxi = RX[i]
+        ryi = RY[i]
+        rzi = RZ[i]
+        a = _weight(A[i])
+        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], di, sci, gi, rxi, ryi, rzi, sx, sy, sz)
+        a2 = _weight(A2[i])
+        wk2, dp2, dq2, dz2 = _fit_terms(a2, DJ2[i], CD2[i], di, sci, gi, rxi, ryi, rzi, tx, ty, tz)
+        S11[i] = (S11[i] + wk * dp * dp) + wk2 * dp2 * dp2
+        S12[i] = (S12[i] + wk * dp * dq) + wk2 * dp2 * dq2
+        S22[i] = (S22[i] + wk * dq * dq) + wk2 * dq2 * dq2
+        T1[i] = (T1[i] + wk * dp * dz) + wk2 * dp2 * dz2
+        T2[i] = (T2[i] + wk * dq * dz) + wk2 * dq2 * dz2
+        SZZ[i] = (SZZ[i] + wk * dz * dz) + wk2 * dz2 * dz2
+        SW[i] = (SW[i] + wk) + wk2
+        TO[i] = (TO[i] + a) + a2
+
+
 def _slopes_t(nx, ny, nz, limit, tiny, one):
     """``geometry.normal_to_slopes`` for one normal, in the dtype of its arguments (``tiny`` = 1e-6,
     ``one`` = 1 in that dtype)."""
@@ -588,48 +682,34 @@ def _n_kernel(
             sc = focal / (d_i if d_i > 0.0 else 1.0)
             scale[x] = sc
             dscale[x] = d_i * sc  # focal, or 0 without depth
-        for k in range(nk):
+        sums = (s11, s12, s22, t1, t2, szz, sw, total)
+        own = (depth[y], scale, dscale, rx, ry, rz)
+        k = 0
+        while k < nk:
             exists, dx, yj, x0, x1, c, ay, ao = _span(k, y, h, w, dys, dxs, ach, aat)
+            sx, sy, sz = _ray_step(kinv, dx, dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
+            # a neighbour and the opposite one (the next in the table) in one pass where both
+            # exist: the pixel's own values and the 8 sums are loaded and stored once for two (the
+            # loop is bound by its loads and stores); the same sums in the same order as two passes
+            k += 1
             if not exists:
                 continue
-            j0 = x0 + dx
-            j1 = x1 + dx
-            sx, sy, sz = _ray_step(kinv, dx, dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
-            A = aff[c, ay, x0 + ao : x1 + ao]  # weights: _weight(A[i]) (bfloat16 or float)
-            DJ = depth[yj, j0:j1]
-            DI = depth[y, x0:x1]
-            CD = cd[yj, j0:j1]
-            RX = rx[x0:x1]
-            RY = ry[x0:x1]
-            RZ = rz[x0:x1]
-            SC = scale[x0:x1]
-            DS = dscale[x0:x1]
-            S11 = s11[x0:x1]
-            S12 = s12[x0:x1]
-            S22 = s22[x0:x1]
-            T1 = t1[x0:x1]
-            T2 = t2[x0:x1]
-            SZZ = szz[x0:x1]
-            SW = sw[x0:x1]
-            TO = total[x0:x1]
-            for i in range(x1 - x0):
-                a = _weight(A[i])
-                wk = CD[i] * a
-                # P_j - P_i = (d_j - d_i) r_j + d_i (r_j - r_i): no cancellation of two nearly
-                # equal points, which in float32 cost ~5e-5 relative at f ~ 500 px
-                e = (DJ[i] - DI[i]) * SC[i]
-                g = DS[i]
-                dp = e * (RX[i] + sx) + g * sx
-                dq = e * (RY[i] + sy) + g * sy
-                dz = e * (RZ[i] + sz) + g * sz
-                S11[i] += wk * dp * dp
-                S12[i] += wk * dp * dq
-                S22[i] += wk * dq * dq
-                T1[i] += wk * dp * dz
-                T2[i] += wk * dq * dz
-                SZZ[i] += wk * dz * dz
-                SW[i] += wk
-                TO[i] += a
+            nb = (c, ay, ao, yj, dx, sx, sy, sz)
+            lo = hi = x1  # the range both exist in: none
+            if k < nk and dys[k] == -dys[k - 1] and dxs[k] == -dx:
+                exists2, dx2, yj2, x02, x12, ch2, ay2, ao2 = _span(k, y, h, w, dys, dxs, ach, aat)
+                if exists2 and min(x1, x12) > max(x0, x02):
+                    tx, ty, tz = _ray_step(kinv, dx2, dys[k], step)
+                    nb2 = (ch2, ay2, ao2, yj2, dx2, tx, ty, tz)
+                    k += 1
+                    lo = max(x0, x02)
+                    hi = min(x1, x12)
+                    _fit_pair(aff, depth, cd, own, sums, lo, hi, nb, nb2)
+                    # outside [lo, hi) at most one of the two exists
+                    _fit_one(aff, depth, cd, own, sums, x02, lo, nb2)
+                    _fit_one(aff, depth, cd, own, sums, hi, x12, nb2)
+            _fit_one(aff, depth, cd, own, sums, x0, lo, nb)
+            _fit_one(aff, depth, cd, own, sums, hi, x1, nb)
         # epilogue: 0-based row slices in, row buffers out (copied back below), selects instead of
         # branches and reciprocals instead of repeated divisions: it vectorises (20.9 -> 8.1 ms for
         # the whole N-step at 640x480, one thread). With anchor="current" ``an`` IS ``normal``: every
@@ -962,6 +1042,9 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg, nor
 
 if HAVE_NUMBA:
     _slopes_t = njit(cache=True, inline="always", error_model="numpy")(_slopes_t)
+    _fit_terms = njit(cache=True, inline="always", error_model="numpy")(_fit_terms)
+    _fit_one = njit(cache=True, inline="always", error_model="numpy", fastmath={"contract"})(_fit_one)
+    _fit_pair = njit(cache=True, inline="always", error_model="numpy", fastmath={"contract"})(_fit_pair)
     _span = njit(cache=True, inline="always", error_model="numpy")(_span)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
