@@ -7,12 +7,15 @@ visits a pixel's 16 neighbours once and keeps every sum in row buffers that stay
 * **CPU**: numba, ``prange`` over rows. Per row, neighbours outer and pixels inner, on 0-based
   1-D row slices, branch-free (selects): LLVM vectorises these loops (AVX2/AVX-512). Indexing a
   2-D array with a signed ``x + dx`` made numba emit a negative-index wrap-around test per load,
-  which kept the loops scalar (4.7x slower, measured). The neighbour loops and the per-pixel
-  epilogues (the D-step's means, the N-step's 2x2 solve) compute in the maps' dtype, as the torch
-  reference does (float64 epilogues were a third of the N-step's time at 4 MP); the rays in
+  which kept the loops scalar (4.7x slower, measured). The neighbour loops, the per-pixel
+  epilogues (the D-step's means, the N-step's 2x2 solve), the affinity and the upsampling compute
+  in the maps' dtype, as the torch reference does (float64 epilogues were a third of the N-step's
+  time at 4 MP); the N-step adds a neighbour and its opposite in one pass; the rays in
   float64, from float column numbers (AVX2 converts no 4 int64 to doubles: an ``x`` in the
-  arithmetic kept those loops scalar). ``exp`` is a polynomial LLVM vectorises (:func:`_exp`),
-  multiply-adds may fuse (``fastmath={"contract"}``: rounding only). Float32 results agree with
+  arithmetic kept those loops scalar). ``exp`` is a polynomial LLVM vectorises (:func:`_exp`).
+  No fastmath flags: with ``{"contract"}`` (fused multiply-adds) a process that compiled the
+  kernels and one that loaded them from numba's cache gave different results (measured), and
+  a rerun must reproduce a run byte for byte. Float32 results agree with
   the float32 torch path to ~1e-5 (normals: a few ill-conditioned fits per image flip in either
   implementation, ``tests/test_fast_level.py``), float64 to rounding.
 * **CUDA**: Triton (:mod:`idnrefine.solver.fast_triton`), the same maths per pixel block, for the
@@ -87,7 +90,7 @@ except Exception:  # pragma: no cover - exercised only without numba
     prange = range  # type: ignore[misc]
 
 
-def jit_kernel(fn, *, fastmath: bool | set[str] = False):
+def jit_kernel(fn, *, fastmath: bool = False):
     """``njit(parallel=True, fastmath=fastmath, cache=True)``; without caching where no cache dir is
     writable. The solver's kernels and ``mvs.patchmatch``'s (``fastmath=True``) both use it.
 
@@ -122,7 +125,8 @@ def _weight(a):
 
 
 def _exp(x):
-    """``exp(x)`` for ``x <= 0`` (float64, within 2 ulp of ``math.exp``; 0 below -708). In the
+    """``exp(x)`` for ``x <= 0`` in the dtype of ``x`` (float64: within 2 ulp of ``math.exp``, 0 below
+    -708; float32: within 2 ulp of float32's, 0 below -87). In the
     kernels a polynomial that LLVM vectorises: numba's ``math.exp`` is a scalar libm call per
     lane without SVML, which kept the affinity and upsampling loops scalar."""
     return math.exp(x) if x >= -708.0 else 0.0
@@ -172,8 +176,41 @@ if HAVE_NUMBA:
 
         return _nbt.float64(_nbt.int64), codegen
 
+    @intrinsic
+    def _f32_bits(typingctx, x):
+        """The bits of the float32 ``x`` as a uint32 (a bitcast)."""
+
+        def codegen(context, builder, signature, args):
+            return builder.bitcast(args[0], _ir.IntType(32))
+
+        return _nbt.uint32(_nbt.float32), codegen
+
     @overload(_exp, inline="always")
     def _exp_ov(x):
+        if x == _nbt.float32:
+
+            def vexp32(x):
+                # as below with float32's 1.5 * 2^23 shifter, Cody-Waite ln 2 and a degree-7
+                # Taylor polynomial (|r| <= ln 2 / 2: truncation 5e-9, below float32's rounding)
+                lo = np.float32(-87.0)
+                xc = max(x, lo)
+                sh = np.float32(12582912.0)
+                kd = xc * np.float32(1.4426950408889634) + sh
+                n = kd - sh
+                r = (xc - n * np.float32(0.693145751953125)) - n * np.float32(1.428606765330187e-06)
+                p = np.float32(1.0 / 5040.0)
+                p = p * r + np.float32(1.0 / 720.0)
+                p = p * r + np.float32(1.0 / 120.0)
+                p = p * r + np.float32(1.0 / 24.0)
+                p = p * r + np.float32(1.0 / 6.0)
+                p = p * r + np.float32(0.5)
+                p = p * r + np.float32(1.0)
+                p = p * r + np.float32(1.0)
+                scale = _bits_to_f32((_f32_bits(kd) + np.uint32(127)) << np.uint32(23))
+                return scale * p if x >= lo else np.float32(0.0)
+
+            return vexp32
+
         def vexp(x):
             # 2^n p(r), n = round(x / ln 2) by the 1.5 * 2^52 shifter (its low bits hold n, so
             # 2^n is a shift of them: no float-int conversion, which AVX2 lacks for 4 doubles)
@@ -236,33 +273,40 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
     pixel-outer with bounds tests, measured).
     """
     c, h, w = image.shape
+    dt = image.dtype  # the level's dtype: float32 weights are stored as bfloat16 anyway
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
-        d2 = np.empty(w)
-        vals = np.empty(w)
+        d2 = np.empty(w, dt)
+        vals = np.empty(w, dt)
         bits = np.empty(w, np.uint32)
         tmp = bits.view(np.float32)
+        cst = np.empty(4, dt)  # constants in dt: a Python float would promote the loops to float64
+        cst[0] = 1.0 / sigma_color
+        cst[1] = cap
+        cst[3] = 0.0
+        inv_sc, cp, zero = cst[0], cst[1], cst[3]
         for m in range(offs.shape[0]):
             o = offs[m]
-            spatial = -o / sigma_spatial
+            cst[2] = -o / sigma_spatial
+            spatial = cst[2]
             for which in range(2):
                 ch_out = 2 * m + which
                 yy = y + o if which == 0 else y
                 n = (w if yy < h else 0) if which == 0 else max(w - o, 0)
                 xo = 0 if which == 0 else o
                 for x in range(w):
-                    d2[x] = 0.0
+                    d2[x] = zero
                 if n > 0:
                     for ch in range(c):
                         A = image[ch, y, 0:n]
                         B = image[ch, yy, xo : xo + n]
                         for i in range(n):
-                            t = np.float64(A[i]) - np.float64(B[i])
+                            t = A[i] - B[i]
                             d2[i] += t * t
                 for i in range(n):
-                    vals[i] = _exp(spatial - min(d2[i] / sigma_color, cap))
+                    vals[i] = _exp(spatial - min(d2[i] * inv_sc, cp))
                 for i in range(n, w):
-                    vals[i] = 0.0
+                    vals[i] = zero
                 _store_weights(out[ch_out, y], vals, bits, tmp)
 
 
@@ -825,39 +869,51 @@ def _upsample_kernel(
 
     The coarse row of a tap depends on the fine row only, its column on the fine column only:
     ``ixs[ox]`` (unsigned, clamped) and ``wxs[ox]`` (bilinear weight, 0 outside) are tabulated
-    once, so that the loops over fine columns are branch-free gathers that vectorise.
+    once; each tap's coarse values are gathered into rows first, so that the arithmetic over fine
+    columns is branch-free and vectorises (in the maps' dtype).
     """
     hc, wc = dc.shape
     nch, hf, wf = imgf.shape
-    ratio_min = 1.0 / ratio_max
+    dt = out_d.dtype
     for y_ in prange(hf):
         y = np.int64(y_)
         vc = (y - 0.5) / 2  # fine v = 2 v_c + 0.5
         v0 = np.int64(math.floor(vc))
-        num_d = np.zeros(wf)
-        den_d = np.zeros(wf)
-        s0 = np.zeros(wf)
-        s1 = np.zeros(wf)
-        s2 = np.zeros(wf)
-        den_n = np.zeros(wf)
-        wsum = np.zeros(wf)
-        colour = np.empty(wf)
-        g_d = np.empty(wf)
-        g_cd = np.empty(wf)
-        g_cn = np.empty(wf)
-        g_0 = np.empty(wf)
-        g_1 = np.empty(wf)
-        g_2 = np.empty(wf)
-        g_j = np.empty(wf)
-        g_c = np.empty(wf)
+        # in the maps' dtype (8 lanes in float32, not 4): the prior is rounded to it anyway;
+        # constants in it too (a Python float would promote the loops to float64)
+        cst = np.empty(14, dt)
+        cst[0] = 0.0
+        cst[1] = 1.0
+        cst[2] = -1.0
+        cst[3] = 1.0 / ratio_max
+        cst[4] = ratio_max
+        cst[5] = 1.0 / sigma_color
+        cst[6] = cap
+        zero, one, minus_one, ratio_min, ratio_mx, inv_sc, cp = cst[0], cst[1], cst[2], cst[3], cst[4], cst[5], cst[6]
+        num_d = np.zeros(wf, dt)
+        den_d = np.zeros(wf, dt)
+        s0 = np.zeros(wf, dt)
+        s1 = np.zeros(wf, dt)
+        s2 = np.zeros(wf, dt)
+        den_n = np.zeros(wf, dt)
+        wsum = np.zeros(wf, dt)
+        colour = np.empty(wf, dt)
+        g_d = np.empty(wf, dt)
+        g_cd = np.empty(wf, dt)
+        g_cn = np.empty(wf, dt)
+        g_0 = np.empty(wf, dt)
+        g_1 = np.empty(wf, dt)
+        g_2 = np.empty(wf, dt)
+        g_j = np.empty(wf, dt)
+        g_c = np.empty(wf, dt)
         fy0 = kinv_f[0, 1] * y + kinv_f[0, 2]
         fy1 = kinv_f[1, 1] * y + kinv_f[1, 2]
         fy2 = kinv_f[2, 1] * y + kinv_f[2, 2]
         # the fine rays once per row (not per tap; an int-to-float per lane does not vectorise)
-        f_x = np.empty(wf)
-        f_y = np.empty(wf)
-        f_z = np.empty(wf)
-        f_lim = np.empty(wf)
+        f_x = np.empty(wf, dt)
+        f_y = np.empty(wf, dt)
+        f_z = np.empty(wf, dt)
+        f_lim = np.empty(wf, dt)
         for x in range(wf):
             fx = kinv_f[0, 0] * x + fy0
             fyy = kinv_f[1, 0] * x + fy1
@@ -868,12 +924,17 @@ def _upsample_kernel(
             f_lim[x] = -plane_eps * math.sqrt(fx * fx + fyy * fyy + fz * fz)
         for oy in range(2):
             iy = v0 + oy
-            wy = 1.0 - abs(vc - iy)
-            if iy < 0 or iy >= hc or wy <= 0.0:
+            wy64 = 1.0 - abs(vc - iy)
+            if iy < 0 or iy >= hc or wy64 <= 0.0:
                 continue
-            cy0 = kinv_c[0, 1] * iy + kinv_c[0, 2]
-            cy1 = kinv_c[1, 1] * iy + kinv_c[1, 2]
-            cy2 = kinv_c[2, 1] * iy + kinv_c[2, 2]
+            cst[7] = wy64
+            cst[8] = kinv_c[0, 0]
+            cst[9] = kinv_c[1, 0]
+            cst[10] = kinv_c[2, 0]
+            cst[11] = kinv_c[0, 1] * iy + kinv_c[0, 2]
+            cst[12] = kinv_c[1, 1] * iy + kinv_c[1, 2]
+            cst[13] = kinv_c[2, 1] * iy + kinv_c[2, 2]
+            wy, k00, k10, k20, cy0, cy1, cy2 = cst[7], cst[8], cst[9], cst[10], cst[11], cst[12], cst[13]
             DC = dc[iy]
             CD = cdc[iy]
             CN = cnc[iy]
@@ -894,30 +955,28 @@ def _upsample_kernel(
                     g_1[x] = N1[j]
                     g_2[x] = N2[j]
                     g_j[x] = j
-                    colour[x] = 0.0
+                    colour[x] = zero
                 for c in range(nch):
                     IF = imgf[c, y]
                     IC = imgc[c, iy]
                     for x in range(wf):
                         g_c[x] = IC[IX[x]]
                     for x in range(wf):
-                        t = np.float64(IF[x]) - g_c[x]
+                        t = IF[x] - g_c[x]
                         colour[x] += t * t
                 for x in range(wf):
                     d_g = g_d[x]
-                    wpos = wy * WX[x] * _exp(-min(colour[x] / sigma_color, cap))
-                    wpos = wpos if d_g > 0.0 else 0.0
+                    wpos = wy * WX[x] * _exp(-min(colour[x] * inv_sc, cp))
+                    wpos = wpos if d_g > zero else zero
                     gx = g_0[x]
                     gy = g_1[x]
                     gz = g_2[x]
                     fj = g_j[x]
-                    pnum = (
-                        gx * (kinv_c[0, 0] * fj + cy0) + gy * (kinv_c[1, 0] * fj + cy1) + gz * (kinv_c[2, 0] * fj + cy2)
-                    )
+                    pnum = gx * (k00 * fj + cy0) + gy * (k10 * fj + cy1) + gz * (k20 * fj + cy2)
                     pden = gx * f_x[x] + gy * f_y[x] + gz * f_z[x]
                     front = pden < f_lim[x]
-                    ratio = pnum / (pden if front else -1.0)
-                    ok = front & (ratio > ratio_min) & (ratio < ratio_max)
+                    ratio = pnum / (pden if front else minus_one)
+                    ok = front & (ratio > ratio_min) & (ratio < ratio_mx)
                     d_p = d_g * ratio if ok else d_g
                     c_d = g_cd[x]
                     c_n = g_cn[x]
@@ -935,24 +994,26 @@ def _upsample_kernel(
         pcn = np.empty(wf, out_d.dtype)
         pw = np.empty(1, out_d.dtype)
         pw[0] = prior_weight
+        cst[7] = 1e-6
+        tiny = cst[7]
         for x in range(wf):
             dd = den_d[x]
             dn = den_n[x]
             ws = wsum[x]
-            pd[x] = num_d[x] / (dd if dd > 0.0 else 1.0) if dd > 0.0 else 0.0
-            r = 1.0 / (dn if dn > 0.0 else 1.0)
-            n0 = s0[x] * r if dn > 0.0 else 0.0
-            n1 = s1[x] * r if dn > 0.0 else 0.0
-            n2 = s2[x] * r if dn > 0.0 else 0.0
+            pd[x] = num_d[x] / (dd if dd > zero else one) if dd > zero else zero
+            r = one / (dn if dn > zero else one)
+            n0 = s0[x] * r if dn > zero else zero
+            n1 = s1[x] * r if dn > zero else zero
+            n2 = s2[x] * r if dn > zero else zero
             nn = math.sqrt(n0 * n0 + n1 * n1 + n2 * n2)
-            good = nn > 1e-6
-            inv = 1.0 / (nn if good else 1.0)
-            pn[0, x] = n0 * inv if good else 0.0
-            pn[1, x] = n1 * inv if good else 0.0
-            pn[2, x] = n2 * inv if good else -1.0
-            rw = 1.0 / (ws if ws > 0.0 else 1.0)
-            pcd[x] = dd * rw if ws > 0.0 else 0.0
-            pcn[x] = dn * rw if (good and ws > 0.0) else 0.0
+            good = nn > tiny
+            inv = one / (nn if good else one)
+            pn[0, x] = n0 * inv if good else zero
+            pn[1, x] = n1 * inv if good else zero
+            pn[2, x] = n2 * inv if good else minus_one
+            rw = one / (ws if ws > zero else one)
+            pcd[x] = dd * rw if ws > zero else zero
+            pcn[x] = dn * rw if (good and ws > zero) else zero
         if not merge:
             for x in range(wf):
                 out_d[y, x] = pd[x]
@@ -1043,14 +1104,14 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg, nor
 if HAVE_NUMBA:
     _slopes_t = njit(cache=True, inline="always", error_model="numpy")(_slopes_t)
     _fit_terms = njit(cache=True, inline="always", error_model="numpy")(_fit_terms)
-    _fit_one = njit(cache=True, inline="always", error_model="numpy", fastmath={"contract"})(_fit_one)
-    _fit_pair = njit(cache=True, inline="always", error_model="numpy", fastmath={"contract"})(_fit_pair)
+    _fit_one = njit(cache=True, inline="always", error_model="numpy")(_fit_one)
+    _fit_pair = njit(cache=True, inline="always", error_model="numpy")(_fit_pair)
     _span = njit(cache=True, inline="always", error_model="numpy")(_span)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
     _affinity_nb = jit_kernel(_affinity_kernel)
-    _d_nb = jit_kernel(_d_kernel, fastmath={"contract"})
-    _n_nb = jit_kernel(_n_kernel, fastmath={"contract"})
+    _d_nb = jit_kernel(_d_kernel)
+    _n_nb = jit_kernel(_n_kernel)
     _upsample_nb = jit_kernel(_upsample_kernel)
     _downsample_nb = jit_kernel(_downsample_kernel)
 
@@ -1382,6 +1443,7 @@ def _upsample_launch(
     np_dtype = _np_dtype(depth_c)
     kc, kf = torch.linalg.inv(K_c.double()), torch.linalg.inv(K_f.double())
     ixs, wxs = _upsample_columns(image_f.shape[-1], depth_c.shape[-1])
+    wxs = wxs.astype(np_dtype)  # the kernel computes in the maps' dtype
     for i in range(depth_c.shape[0]):
 
         def arr(t: Tensor, i: int = i) -> np.ndarray:
