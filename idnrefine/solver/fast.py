@@ -149,41 +149,23 @@ if HAVE_NUMBA:
     from numba.core import types as _nbt
     from numba.extending import intrinsic, overload
 
-    @intrinsic
-    def _bits_to_f32(typingctx, u):
-        """The float32 whose bits are the uint32 ``u`` (a bitcast: vectorises, no memory)."""
+    def _bitcast(src, dst, ir_type, doc):
+        """An intrinsic reinterpreting a ``src`` scalar's bits as ``dst`` (vectorises, no memory)."""
 
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.FloatType())
+        @intrinsic
+        def cast(typingctx, x):
+            def codegen(context, builder, signature, args):
+                return builder.bitcast(args[0], ir_type)
 
-        return _nbt.float32(_nbt.uint32), codegen
+            return dst(src), codegen
 
-    @intrinsic
-    def _f64_bits(typingctx, x):
-        """The bits of the float64 ``x`` as an int64 (a bitcast)."""
+        cast.__doc__ = doc
+        return cast
 
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.IntType(64))
-
-        return _nbt.int64(_nbt.float64), codegen
-
-    @intrinsic
-    def _bits_f64(typingctx, u):
-        """The float64 whose bits are the int64 ``u`` (a bitcast)."""
-
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.DoubleType())
-
-        return _nbt.float64(_nbt.int64), codegen
-
-    @intrinsic
-    def _f32_bits(typingctx, x):
-        """The bits of the float32 ``x`` as a uint32 (a bitcast)."""
-
-        def codegen(context, builder, signature, args):
-            return builder.bitcast(args[0], _ir.IntType(32))
-
-        return _nbt.uint32(_nbt.float32), codegen
+    _bits_to_f32 = _bitcast(_nbt.uint32, _nbt.float32, _ir.FloatType(), "The float32 whose bits are the uint32.")
+    _f32_bits = _bitcast(_nbt.float32, _nbt.uint32, _ir.IntType(32), "The bits of the float32 as a uint32.")
+    _f64_bits = _bitcast(_nbt.float64, _nbt.int64, _ir.IntType(64), "The bits of the float64 as an int64.")
+    _bits_f64 = _bitcast(_nbt.int64, _nbt.float64, _ir.DoubleType(), "The float64 whose bits are the int64.")
 
     @overload(_exp, inline="always")
     def _exp_ov(x):
@@ -387,7 +369,7 @@ def _d_kernel(
     nk = dys.shape[0]
     dt = depth.dtype
     # constants in the maps' dtype: a Python float would promote the float32 loop to float64
-    cst = np.empty(7, dt)
+    cst = np.empty(10, dt)
     cst[0] = 0.0
     cst[1] = -1.0
     cst[2] = 1.0 / ratio_max
@@ -395,6 +377,9 @@ def _d_kernel(
     cst[4] = 1.0 if blend > 0.0 else 0.0
     cst[5] = 1.0
     cst[6] = 1.0 / blend if blend > 0.0 else 0.0
+    cst[7] = 0.1
+    cst[8] = decay
+    cst[9] = conf_eps
     zero = cst[0]
     minus_one = cst[1]
     r_min = cst[2]
@@ -402,11 +387,7 @@ def _d_kernel(
     bl = cst[4]
     inv_full = cst[6]
     one = cst[5]
-    cst2 = np.empty(3, dt)
-    cst2[0] = 0.1
-    cst2[1] = decay
-    cst2[2] = conf_eps
-    tenth, dec, ceps = cst2[0], cst2[1], cst2[2]
+    tenth, dec, ceps = cst[7], cst[8], cst[9]
     xs = np.arange(w).astype(np.float64)
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
