@@ -44,6 +44,31 @@ def test_colorize_normal_convention():
     np.testing.assert_array_equal(rgb[0, 2], [0, 0, 0])  # zero vector = missing
 
 
+def test_colorize_normal_is_the_rounded_map_and_blacks_out_non_finite():
+    """(n + 1) / 2 * 255 rounded (float32 arithmetic: one level off at a tie at most), clamped;
+    any non-finite component or a zero vector is black."""
+    rng = np.random.default_rng(0)
+    n = rng.normal(size=(40, 50, 3)).astype(np.float32)
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    n[0, :3] = [[np.nan, 0, -1], [0, np.inf, -1], [0, 0, 0]]
+    n[1, 0] = [2.0, -3.0, -1.0]  # out of range: clamped
+    rgb = colorize_normal(n)
+    want = np.rint(np.clip((n.astype(np.float64) + 1) * 0.5, 0, 1) * 255)
+    ok = np.ones(n.shape[:2], bool)
+    ok[0, :3] = False
+    assert np.abs(rgb[ok].astype(int) - want[ok]).max() <= 1 and (rgb[ok] != want[ok]).mean() < 1e-3
+    np.testing.assert_array_equal(rgb[0, :3], 0)
+    np.testing.assert_array_equal(rgb[1, 0], [255, 0, 0])
+
+
+def test_colorize_depth_clamps_and_blacks_out_missing():
+    d = np.array([[0.5, 1.0, 1.5, 2.0, 2.5, 0.0, np.nan, np.inf, -1.0]], np.float32)
+    rgb = colorize_depth(d, 1.0, 2.0)
+    turbo = cv2.applyColorMap(np.uint8([[0, 0, 128, 255, 255]]), cv2.COLORMAP_TURBO)[0, :, ::-1]
+    np.testing.assert_array_equal(rgb[0, :5], turbo)  # below lo = lo, above hi = hi, 1.5 -> 128 (tie: even)
+    np.testing.assert_array_equal(rgb[0, 5:], 0)
+
+
 def test_colorize_confidence():
     c = np.array([[0, 0.5, 1, np.nan, 2]], np.float32)
     g = colorize_confidence(c)

@@ -5,12 +5,14 @@ from __future__ import annotations
 import json
 import os
 
+import cv2
 import numpy as np
 import pytest
 
 from idnrefine.errors import IdnError
 from idnrefine.io.colmap import read_colmap
 from idnrefine.io.maps import load_map
+from idnrefine.io.preview import colorize_confidence
 from idnrefine.io.workspace import OutputWorkspace, read_output_workspace
 
 pycolmap = pytest.importorskip("pycolmap")
@@ -54,6 +56,12 @@ def test_layout_and_readback(tmp_path, synthetic_plane_scene):
         np.testing.assert_allclose(v.K, t.K)
         np.testing.assert_allclose(v.cam_from_world, t.cam_from_world, atol=1e-12)
     assert [v.name for v in read_output_workspace(root, images=["001.png"]).views] == ["001.png"]
+    # the 16-bit normal PNG (stored, not deflated) round-trips to its quantisation; the confidence
+    # preview is one grey channel, the strip's confidence panel
+    np.testing.assert_allclose(load_map(out["001.png"]["normal_png"], kind="normal"), scene.views[1].normal, atol=1e-4)
+    grey = cv2.imread(str(out["001.png"]["preview_confidence"]), cv2.IMREAD_UNCHANGED)
+    assert grey.ndim == 2 and grey.dtype == np.uint8
+    np.testing.assert_array_equal(grey, colorize_confidence(scene.views[1].confidence)[..., 0])
     # the workspace is a COLMAP dense workspace for our own reader too
     assert read_colmap(root).meta["map_type"] == "geometric"
     assert json.loads(ws.write_summary({"views": 3, "rmse": np.float32(0.5)}).read_text())["rmse"] == 0.5

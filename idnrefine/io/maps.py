@@ -184,6 +184,15 @@ PNG_MAPS = [cv2.IMWRITE_PNG_COMPRESSION, 1, cv2.IMWRITE_PNG_STRATEGY, cv2.IMWRIT
 )
 
 
+#: normal maps stored (deflate level 0, no row filter): their 16-bit values are noise in the low
+#: bytes, so Huffman coding saved only 25 % of their bytes (640x480: 1.85 -> 1.38 MB) for 25 ms of
+#: encoding, the largest item of a view's writing; stored: 2 ms (measured). Depth and confidence
+#: keep PNG_MAPS (they shrink to a third and to 80 % for ~8 ms each).
+PNG_NORMALS = [cv2.IMWRITE_PNG_COMPRESSION, 0] + (
+    [] if PNG_FILTER is None else [PNG_FILTER, int(cv2.IMWRITE_PNG_FILTER_NONE)]
+)
+
+
 def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_missing: bool = False) -> bytes:
     if kind == "depth":
         if not depth_scale > 0:
@@ -205,7 +214,7 @@ def _encode_png(a: np.ndarray, kind: str, depth_scale: float, path: Path, far_mi
     else:
         n = np.clip(np.where(np.isfinite(a), a, 0.0), -1.0, 1.0)
         img = np.rint((n + 1.0) * 0.5 * _U16).astype(np.uint16)[..., ::-1]  # cv2 writes BGR
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), PNG_MAPS)
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img), PNG_NORMALS if kind == "normal" else PNG_MAPS)
     if not ok:
         raise IdnError("PNG encoding failed", path)
     return buf.tobytes()

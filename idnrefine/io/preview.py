@@ -44,27 +44,33 @@ def colorize_depth(depth: np.ndarray, lo: float | None = None, hi: float | None 
     ``lo``/``hi`` default to the 2nd/98th percentiles of the valid depth; values outside are
     clamped.
     """
-    d = np.asarray(depth, dtype=np.float64)
+    d = np.asarray(depth)
     valid = np.isfinite(d) & (d > 0)
     if lo is None or hi is None:
         r = depth_range(d) or (0.0, 1.0)
         lo = r[0] if lo is None else lo
         hi = r[1] if hi is None else hi
     span = hi - lo if hi > lo else 1.0
-    t = np.clip((np.where(valid, d, lo) - lo) / span, 0.0, 1.0)
-    rgb = cv2.applyColorMap(np.rint(t * 255).astype(np.uint8), cv2.COLORMAP_TURBO)[..., ::-1]
-    rgb = np.ascontiguousarray(rgb)
+    # OpenCV's saturating scale-and-round to 8 bits (NaN -> 0, masked below): 4 -> 2.5 ms a
+    # 640x480 preview against numpy in float64
+    t = cv2.convertScaleAbs(np.ascontiguousarray(d, np.float64), alpha=255.0 / span, beta=-255.0 * lo / span)
+    t = np.where(d > lo, t, np.uint8(0))  # convertScaleAbs folds values below lo back up (|x|)
+    rgb = cv2.cvtColor(cv2.applyColorMap(t, cv2.COLORMAP_TURBO), cv2.COLOR_BGR2RGB)
     rgb[~valid] = 0
     return rgb
 
 
 def colorize_normal(normal: np.ndarray) -> np.ndarray:
     """``(H, W, 3)`` camera-frame normals -> ``(H, W, 3)`` uint8, ``(n + 1) / 2``; missing black."""
-    n = np.asarray(normal, dtype=np.float64)
-    finite = np.all(np.isfinite(n), axis=-1)
-    n = np.where(finite[..., None], n, 0.0)
-    valid = finite & (np.linalg.norm(n, axis=-1) > 1e-6)
-    rgb = np.rint(np.clip((n + 1.0) * 0.5, 0.0, 1.0) * 255).astype(np.uint8)
+    # float32, a squared norm (finite only where every component is) and OpenCV's saturating
+    # scale-and-round: the float64 version with np.linalg.norm took 22 ms of a 640x480 view's
+    # writing, this one 2.5 (a few values at a rounding tie differ by one level)
+    n = np.ascontiguousarray(normal, dtype=np.float32)
+    h, w = n.shape[:2]
+    sq = np.einsum("...i,...i->...", n, n)
+    valid = np.isfinite(sq) & (sq > np.float32(1e-12))
+    flat = n.reshape(h, w * 3)
+    rgb = cv2.addWeighted(flat, 127.5, flat, 0.0, 127.5, dtype=cv2.CV_8U).reshape(h, w, 3)
     rgb[~valid] = 0
     return rgb
 
