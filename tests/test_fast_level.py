@@ -119,9 +119,11 @@ def test_level_float64_batch_general_K_is_exact():
     a, b = _realish(2), _realish(5)
     b = (b[0], b[1] * np.array([[1.1, 1, 1], [1, 0.9, 1], [1, 1, 1]]), *b[2:])
     d, n, cd, cn, image, K = _batch([a, b], torch.float64)
-    for anchor, propagation, mean in (("current", "plane", "depth"), ("initial", "plane", "inverse"),
-                                      ("initial", "blend", "depth"), ("initial", "blend", "inverse")):
-        kw = dict(LEVEL, iterations=3, anchor=anchor, propagation=propagation, mean=mean)
+    # every propagation x mean (the D kernel has a loop per pair), and a partial full-slope confidence
+    for anchor, propagation, mean, full in (("current", "plane", "depth", 1.0), ("initial", "plane", "inverse", 1.0),
+                                            ("initial", "blend", "depth", 1.0), ("initial", "blend", "inverse", 1.0),
+                                            ("current", "blend", "inverse", 0.5)):
+        kw = dict(LEVEL, iterations=3, anchor=anchor, propagation=propagation, mean=mean, full_slope=full)
         ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
         out = _solve_level(d, n, cd, cn, image, K, backend="numba", **kw)
         _close(ref, out, 1e-10, 1e-10, 1e-10)

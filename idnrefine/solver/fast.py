@@ -331,6 +331,48 @@ def _plane_test(nx, ny, nz, rx, ry, rz, sx, sy, sz, lim, d_j, r_min, r_max, minu
     return pnum, pd, front & (pnum < r_min * pd) & (pnum > r_max * pd) & (d_j > zero)
 
 
+def _d_sums(rows, cst, blend, inverse):
+    """The D-step's sums over one neighbour's row span: ``rows`` its 0-based row slices (weights,
+    the neighbour's maps, pixel i's rays and sums), ``cst`` the ray step and constants.
+
+    ``blend``, ``inverse``: the propagation and the mean, passed as constants so that each of the
+    four inlined copies keeps only its own arithmetic (LLVM neither unswitches nor folds these
+    loop-invariant tests itself: the plane propagation ran the blend's arithmetic with a zero
+    factor). The blend is the reference's formula (``steps.d_step``) as written there."""
+    A, DJ, NX, NY, NZ, CD, CN, RX, RY, RZ, LIM, NUM, DEN, VO, TO = rows
+    sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full = cst
+    for i in range(DJ.shape[0]):
+        a = _weight(A[i])
+        d_j = DJ[i]
+        pnum, pd, ok = _plane_test(
+            NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
+        )
+        c_nj = CN[i]
+        ca = CD[i] * a
+        if blend:
+            # blend: weight c_d w (not c_d c_n w), the slope scaled by s_j = min(1, c_n / full)
+            # (steps.d_step): d_j + s_j (d_ji - d_j) = d_j eff, eff pd = pd + s_j (pnum - pd)
+            e_pd = pd + min(c_nj * inv_full, one) * (pnum - pd)
+            cw = ca
+        else:
+            e_pd = pnum
+            cw = CD[i] * c_nj * a
+        wv = cw if ok else zero
+        # one division for both means: 1 / (d_j eff) = pd / (d_j eff pd)
+        dep = d_j * e_pd
+        if inverse:
+            nu = pd if ok else one
+            de = dep if ok else one
+        else:
+            nu = dep
+            de = pd
+        val = nu / de
+        NUM[i] += wv * val
+        DEN[i] += wv
+        VO[i] += ca if wv > zero else zero
+        TO[i] += a
+
+
 def _d_kernel(
     depth,
     normal,
@@ -456,31 +498,18 @@ def _d_kernel(
             FD = fb_den[x0:x1]
             FV = fb_vouch[x0:x1]
             TO = total[x0:x1]
-            for i in range(x1 - x0):
-                a = _weight(A[i])
-                d_j = DJ[i]
-                pnum, pd, ok = _plane_test(
-                    NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
-                )
-                c_nj = CN[i]
-                # blend: weight c_d w (not c_d c_n w), slope scaled by c_n (steps.d_step); the
-                # blended ratio eff = ratio - b (ratio - 1), b = bl (1 - s_j), times pd:
-                g = c_nj + bl * (one - c_nj)
-                b = bl * (one - min(c_nj * inv_full, one))
-                e_pd = pnum * (one - b) + b * pd
-                cw = CD[i] * g * a
-                wv = cw if ok else zero
-                # one division for both means: LLVM does not unswitch the loop-invariant
-                # ``inverse`` but if-converts it, so two divisions per neighbour and pixel were
-                # executed (from the IR); 1 / (d_j eff) = pd / (d_j eff pd)
-                dep = d_j * e_pd
-                nu = (pd if ok else one) if inverse else dep
-                de = (dep if ok else one) if inverse else pd
-                val = nu / de
-                NUM[i] += wv * val
-                DEN[i] += wv
-                VO[i] += CD[i] * a if wv > zero else zero
-                TO[i] += a
+            rows = (A, DJ, NX, NY, NZ, CD, CN, RX, RY, RZ, LIM, NUM, DEN, VO, TO)
+            cs = (sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full)
+            # the loop specialised per mode (_d_sums): D-step 0.85x for the plane propagation
+            if bl > zero:
+                if inverse:
+                    _d_sums(rows, cs, True, True)
+                else:
+                    _d_sums(rows, cs, True, False)
+            elif inverse:
+                _d_sums(rows, cs, False, True)
+            else:
+                _d_sums(rows, cs, False, False)
             if holes:
                 # the fallback of a pixel without depth that no plane reached: the mean depth of
                 # the neighbours that have one. Only rows with such a pixel need it (few, after
@@ -493,7 +522,8 @@ def _d_kernel(
                     )[2]
                     has_j = d_j > zero
                     c_nj = CN[i]
-                    fb = CD[i] * (c_nj + bl * (one - c_nj)) * a if (has_j & (ok ^ True)) else zero
+                    cw = CD[i] * a if bl > zero else CD[i] * c_nj * a  # as in _d_sums
+                    fb = cw if (has_j & (ok ^ True)) else zero
                     if inverse:
                         d_v = one / (d_j if has_j else one)
                     else:
@@ -1090,6 +1120,7 @@ if HAVE_NUMBA:
     _span = njit(cache=True, inline="always", error_model="numpy")(_span)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
+    _d_sums = njit(cache=True, inline="always", error_model="numpy")(_d_sums)
     _affinity_nb = jit_kernel(_affinity_kernel)
     _d_nb = jit_kernel(_d_kernel)
     _n_nb = jit_kernel(_n_kernel)
