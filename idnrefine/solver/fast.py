@@ -10,7 +10,10 @@ visits a pixel's 16 neighbours once and keeps every sum in row buffers that stay
   which kept the loops scalar (4.7x slower, measured). The neighbour loops, the per-pixel
   epilogues (the D-step's means, the N-step's 2x2 solve), the affinity and the upsampling compute
   in the maps' dtype, as the torch reference does (float64 epilogues were a third of the N-step's
-  time at 4 MP); the N-step adds a neighbour and its opposite in one pass; the rays in
+  time at 4 MP); the N-step adds a neighbour and its opposite in one pass; the D-step's neighbour
+  loop exists once per propagation and mean (:func:`_d_sums`, inlined with constant flags: LLVM
+  neither unswitched nor folded those loop-invariant tests, so the plane propagation paid for the
+  blend's arithmetic, 0.83x measured); the rays in
   float64, from float column numbers (AVX2 converts no 4 int64 to doubles: an ``x`` in the
   arithmetic kept those loops scalar). ``exp`` is a polynomial LLVM vectorises (:func:`_exp`).
   No fastmath flags: with ``{"contract"}`` (fused multiply-adds) a process that compiled the
