@@ -503,7 +503,7 @@ def _d_kernel(
             TO = total[x0:x1]
             rows = (A, DJ, NX, NY, NZ, CD, CN, RX, RY, RZ, LIM, NUM, DEN, VO, TO)
             cs = (sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full)
-            # the loop specialised per mode (_d_sums): D-step 0.85x for the plane propagation
+            # the loop specialised per mode (_d_sums): D-step 0.83x for the plane propagation
             if bl > zero:
                 if inverse:
                     _d_sums(rows, cs, True, True)
