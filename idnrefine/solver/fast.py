@@ -785,6 +785,8 @@ def _n_kernel(
         o1 = np.empty(w, dt)
         o2 = np.empty(w, dt)
         oc = np.empty(w, dt)
+        gd = np.empty(w, dt)
+        cis = np.empty(w, dt)
         # the 2x2 solve in the maps' dtype: in float64 it was half of the N-step's time at 4 MP
         # (4-wide divisions and a square root per pixel); the float32 torch reference solves in
         # float32 too. Constants in that dtype (a Python float would promote the loop)
@@ -833,6 +835,23 @@ def _n_kernel(
             o0[x] = v0
             o1[x] = v1
             o2[x] = v2
+            gd[x] = one if good else zero
+            cis[x] = ci
+        for x in range(w):
+            # the confidence in a second pass: one loop kept 40 values on the stack per 8 pixels
+            # (register pressure, from the assembly); split, the N-step 0.95-0.97x at 2048²
+            good = gd[x] > zero
+            ci = cis[x]
+            valid = DR[x] > zero
+            v0 = o0[x]
+            v1 = o1[x]
+            v2 = o2[x]
+            m11 = s11[x]
+            m12 = s12[x]
+            m22 = s22[x]
+            m1 = t1[x]
+            m2 = t2[x]
+            mzz = szz[x]
             qa, qb = _slopes_t(v0, v1, v2, lim, tiny, one)
             res = qa * qa * m11 + two * qa * qb * m12 + qb * qb * m22 - two * qa * m1 - two * qb * m2 + mzz
             spread = m11 + m22
