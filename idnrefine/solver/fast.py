@@ -414,25 +414,24 @@ def _d_kernel(
     nk = dys.shape[0]
     dt = depth.dtype
     # constants in the maps' dtype: a Python float would promote the float32 loop to float64
-    cst = np.empty(10, dt)
+    cst = np.empty(9, dt)
     cst[0] = 0.0
     cst[1] = -1.0
     cst[2] = 1.0 / ratio_max
     cst[3] = ratio_max
-    cst[4] = 1.0 if blend > 0.0 else 0.0
-    cst[5] = 1.0
-    cst[6] = 1.0 / blend if blend > 0.0 else 0.0
-    cst[7] = 0.1
-    cst[8] = decay
-    cst[9] = conf_eps
+    cst[4] = 1.0
+    cst[5] = 1.0 / blend if blend > 0.0 else 0.0
+    cst[6] = 0.1
+    cst[7] = decay
+    cst[8] = conf_eps
     zero = cst[0]
     minus_one = cst[1]
     r_min = cst[2]
     r_max = cst[3]
-    bl = cst[4]
-    inv_full = cst[6]
-    one = cst[5]
-    tenth, dec, ceps = cst[7], cst[8], cst[9]
+    one = cst[4]
+    inv_full = cst[5]
+    tenth, dec, ceps = cst[6], cst[7], cst[8]
+    blended = blend > 0.0  # propagation="blend": only a flag now (each mode has its own loop)
     xs = np.arange(w).astype(np.float64)
     for y_ in prange(h):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
@@ -504,7 +503,7 @@ def _d_kernel(
             rows = (A, DJ, NX, NY, NZ, CD, CN, RX, RY, RZ, LIM, NUM, DEN, VO, TO)
             cs = (sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full)
             # the loop specialised per mode (_d_sums): D-step 0.83x for the plane propagation
-            if bl > zero:
+            if blended:
                 if inverse:
                     _d_sums(rows, cs, True, True)
                 else:
@@ -525,7 +524,7 @@ def _d_kernel(
                     )[2]
                     has_j = d_j > zero
                     c_nj = CN[i]
-                    cw = CD[i] * a if bl > zero else CD[i] * c_nj * a  # as in _d_sums
+                    cw = CD[i] * a if blended else CD[i] * c_nj * a  # as in _d_sums
                     fb = cw if (has_j & (ok ^ True)) else zero
                     if inverse:
                         d_v = one / (d_j if has_j else one)
