@@ -177,6 +177,18 @@ def _trim() -> None:
         pass
 
 
+def _mapped_mb(part: str) -> float:
+    """Resident MB of this process's mappings of files whose path contains ``part`` (``/proc/self/smaps``)."""
+    total, inside = 0, False
+    for line in open("/proc/self/smaps"):
+        head = line.split()
+        if head and "-" in head[0] and len(head) >= 5 and not line.startswith(("Rss", "Pss", "Size")):
+            inside = len(head) >= 6 and part in head[5]
+        elif inside and line.startswith("Rss:"):
+            total += int(head[1])
+    return total / 1024
+
+
 def _reset_peak() -> None:
     """VmHWM := VmRSS (Linux >= 4.0), so that the next peak is that of the next stage alone."""
     with open("/proc/self/clear_refs", "w") as f:
@@ -307,19 +319,24 @@ def child_first(h: int, w: int) -> dict:
     depth, _, image, K, conf, _ = _scene(h, w, "cpu")
     _trim()
     base = _status_mb("VmRSS")
+    anon, file, llvm = _status_mb("RssAnon"), _status_mb("RssFile"), _mapped_mb("llvmlite")
     _reset_peak()
     t = time.perf_counter()
     solve(depth, None, image, K, conf)
     first_s = time.perf_counter() - t
     first_mb = _status_mb("VmHWM") - base
     rss1 = _status_mb("VmRSS")
+    # private (anonymous) pages against pages of mapped files (shared, clean: the kernel can drop
+    # and reread them), numba's LLVM library among them
+    anon, file, llvm = _status_mb("RssAnon") - anon, _status_mb("RssFile") - file, _mapped_mb("llvmlite") - llvm
     _reset_peak()
     t = time.perf_counter()
     solve(depth, None, image, K, conf)
     second_s = time.perf_counter() - t
     second_mb = _status_mb("VmHWM") - rss1
     return {"size": f"{w}x{h}", "import_s": import_s, "first_s": first_s, "second_s": second_s,
-            "first_peak_mb": first_mb, "second_peak_mb": second_mb, "kept_after_first_mb": rss1 - base}
+            "first_peak_mb": first_mb, "second_peak_mb": second_mb, "kept_after_first_mb": rss1 - base,
+            "kept_private_mb": anon, "kept_file_mb": file, "kept_llvmlite_mb": llvm}
 
 
 def whole_report(cases: list[str], repeat: int) -> None:
@@ -361,7 +378,9 @@ def whole_report(cases: list[str], repeat: int) -> None:
           f"import {f['import_s']:.2f} s; first solve {f['first_s']:.2f} s vs second {f['second_s']:.2f} s "
           f"(extra {f['first_s'] - f['second_s']:.2f} s, target ≤ 2); peak {f['first_peak_mb']:.0f} MB vs "
           f"{f['second_peak_mb']:.0f} MB (extra {f['first_peak_mb'] - f['second_peak_mb']:.0f} MB, target ≤ 60; "
-          f"kept after the first call {f['kept_after_first_mb']:.0f} MB)")
+          f"kept after the first call {f['kept_after_first_mb']:.0f} MB: {f['kept_private_mb']:.0f} MB private, "
+          f"{f['kept_file_mb']:.0f} MB pages of mapped files, {f['kept_llvmlite_mb']:.0f} MB of them "
+          "llvmlite's LLVM library)")
 
 
 def bandwidth_gbs() -> float:

@@ -1133,6 +1133,32 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg, nor
             ocn[y2, x2] = c_out if good else 0.0
 
 
+def _clean_kernel(depth, conf, conf_eps, out_d, out_c):
+    """``solve._clean`` of a depth map and its confidence in one pass (rows of ``(R, W)`` maps):
+    depth that is not finite and > 0 becomes 0; the confidence is 0 there, where it is not
+    finite or below ``conf_eps``, and ``min(c, 1)`` elsewhere. The torch form made 9 full-size
+    passes and 6 temporaries: 47 -> 16 ms at 4 MP with freed pages returned first, as in the solve."""
+    rows, w = depth.shape
+    for r in prange(rows):
+        cst = np.empty(4, depth.dtype)  # constants in the maps' dtype (as torch compares)
+        cst[0] = 0.0
+        cst[1] = 1.0
+        cst[2] = conf_eps
+        cst[3] = math.inf
+        zero, one, ceps, inf = cst[0], cst[1], cst[2], cst[3]
+        D = depth[r]
+        C = conf[r]
+        OD = out_d[r]
+        OC = out_c[r]
+        for x in range(w):
+            d = D[x]
+            c = C[x]
+            ok = (d > zero) & (d < inf)  # NaN fails both
+            keep = ok & (c >= ceps) & (c < inf)
+            OD[x] = d if ok else zero
+            OC[x] = min(c, one) if keep else zero
+
+
 if HAVE_NUMBA:
     _slopes_t = njit(cache=True, inline="always", error_model="numpy")(_slopes_t)
     _fit_terms = njit(cache=True, inline="always", error_model="numpy")(_fit_terms)
@@ -1147,6 +1173,7 @@ if HAVE_NUMBA:
     _n_nb = jit_kernel(_n_kernel)
     _upsample_nb = jit_kernel(_upsample_kernel)
     _downsample_nb = jit_kernel(_downsample_kernel)
+    _clean_nb = jit_kernel(_clean_kernel)
 
 
 # ------------------------------------------------------------------------------- host side
@@ -1612,6 +1639,36 @@ def downsample_numba(
     return d_t, n_t, cd_t, cn_t, img_t, scale_intrinsics(K, 0.5)
 
 
+def _row_view(t: Tensor) -> np.ndarray | None:
+    """A CPU float32 / float64 tensor's memory as ``(rows, W)`` numpy (no copy), or None where it
+    is not contiguous or of another dtype (the caller then takes its torch path)."""
+    if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64) or not t.is_contiguous() or t.dim() < 2:
+        return None
+    return t.detach().view(-1, t.shape[-1]).numpy()
+
+
+def clean_numba(depth: Tensor, conf: Tensor) -> tuple[Tensor, Tensor] | None:
+    """``solve._clean``'s depth and depth confidence in one pass, as new tensors (CPU, no grad).
+
+    Args:
+        depth, conf: ``(B, 1, H, W)`` of one float dtype.
+    Returns:
+        depth (0 where not finite and > 0) and confidence (0 there, where not finite or below
+        ``CONF_EPS``, else at most 1), bit for bit the torch form's; None where not applicable.
+    """
+    _require_numba()
+    if conf.shape != depth.shape or conf.dtype != depth.dtype:
+        return None
+    d, c = depth.contiguous(), conf.contiguous()
+    src_d, src_c = _row_view(d), _row_view(c)
+    if src_d is None or src_c is None:
+        return None
+    out_d, out_c = torch.empty_like(d), torch.empty_like(c)
+    with _LAUNCH:
+        _clean_nb(src_d, src_c, CONF_EPS, _row_view(out_d), _row_view(out_c))
+    return out_d, out_c
+
+
 def _load_trim() -> Any:
     import ctypes
     import ctypes.util
@@ -1654,7 +1711,7 @@ def kernels_cached(kernels: tuple | None = None) -> bool:
     """
     if not numba_available():
         return True
-    for kernel in kernels or (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb):
+    for kernel in kernels or (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb, _clean_nb):
         index = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
         if index is None:  # a NullCache: compiled in every process
             return False

@@ -50,10 +50,13 @@ def want_coarser(measured: Tensor, reach: int, min_coverage: float = 0.5) -> boo
     h, w = measured.shape[-2:]
     if max(h, w) <= 2:
         return False
-    if not bool(measured.any()):
+    # one count (a float mean of the mask took 11 ms at 4 MP, its float copy included)
+    count = int(measured.count_nonzero())
+    if count == 0:
         return False
-    coverage = float(measured.to(torch.float32).mean())
-    return coverage < min_coverage or not reaches_everywhere(measured, reach)
+    if count < min_coverage * measured.numel():
+        return True
+    return count < measured.numel() and not reaches_everywhere(measured, reach)
 
 
 def _pad_even(x: Tensor) -> Tensor:

@@ -67,18 +67,17 @@ class SolveResult:
 
 
 def _clean(
-    depth: Tensor, normal: Tensor | None, conf_d: Tensor, conf_n: Tensor | None
+    depth: Tensor, normal: Tensor | None, conf_d: Tensor, conf_n: Tensor | None, fused: bool = False
 ) -> tuple[Tensor, Tensor | None, Tensor, Tensor | None]:
     """Missing depth (0, negative, non-finite) and non-finite maps become "no data", conf 0.
 
     Returns new tensors (never the inputs: the kernels may take them over as their state), made
     with masks rather than ``where`` against zero maps, in place on the new tensor where no
     gradient is wanted (one full-size map per output, not three: at 4 MP the temporaries stayed
-    resident in the heap and raised the solve's peak).
+    resident in the heap and raised the solve's peak). ``fused``: depth and its confidence in one
+    numba pass where it applies (``fast.clean_numba``, the same values).
     """
     grad = torch.is_grad_enabled() and any(t is not None and t.requires_grad for t in (depth, normal, conf_d, conf_n))
-    invalid = ~valid_depth(depth)
-    depth = depth.masked_fill(invalid, 0.0)
 
     def conf(c: Tensor, extra_invalid: Tensor) -> Tensor:
         c = torch.nan_to_num(c, nan=0.0, posinf=0.0, neginf=0.0)
@@ -88,8 +87,20 @@ def _clean(
         c.clamp_(0, 1)
         return c.masked_fill_(extra_invalid | (c < CONF_EPS), 0.0)
 
-    conf_d = conf(conf_d, invalid)
+    cleaned = None
+    if fused and not grad:
+        from idnrefine.solver import fast
+
+        cleaned = fast.clean_numba(depth, conf_d)
+    if cleaned is not None:
+        depth, conf_d = cleaned
+    else:
+        invalid = ~valid_depth(depth)
+        depth = depth.masked_fill(invalid, 0.0)
+        conf_d = conf(conf_d, invalid)
     if normal is not None:
+        if cleaned is not None:
+            invalid = depth <= 0  # exactly the pixels the pass zeroed
         finite = torch.nan_to_num(normal)
         nbad = ~(torch.isfinite(normal).all(1, keepdim=True) & (norm3(finite) > 0.5))
         normal = torch.where(nbad, default_normal(depth), finite)
@@ -335,6 +346,7 @@ def solve_torch(
         None if normal is None else normal.to(dtype),
         conf_depth.to(dtype),
         None if conf_normal is None else conf_normal.to(dtype),
+        fused=backend == "numba",
     )
     kw = level_options(opt, backend)
 

@@ -180,6 +180,7 @@ def solve_tiled(
         None if estimate else normal.to(dtype),
         conf_depth.to(dtype),
         None if conf_normal is None else conf_normal.to(dtype),
+        fused=backend == "numba",
     )
     o = max(int(x) for x in offsets)
     kw = level_options(opt, backend)
