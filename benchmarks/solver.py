@@ -25,7 +25,8 @@ normals estimated, per stage: time and resident memory (``/proc/self/status`` Vm
 stage's start and its VmHWM peak, reset per stage through ``/proc/self/clear_refs``), over the
 process's baseline (inputs built, numba warmed on a 64x64 solve); a fresh process per case, best of
 ``--repeat`` fresh processes for time; timings as a ratio to the copy floor of the output maps
-measured in the same process. Plus the first call in a fresh process (cache warm, no warm-up).
+measured in the same process. Plus the first call in a fresh process (cache warm, no warm-up), with
+scipy importable and hidden (numba imports it for its BLAS check; here it is only a test extra).
 ``--weights`` times a numba level (5 iterations, ``RUN_SOLVER``'s rules) with bfloat16 against float32
 affinity weights (``fast.BF16_AFFINITY``), alternating in one process, and states the pair ratios.
 ``--large`` solves one 24-megapixel view with ``solver.tiling.solve_tiled`` under a memory cap.
@@ -371,10 +372,14 @@ def whole_report(cases: list[str], repeat: int) -> None:
             print(f"| {s['stage']} | {s['calls']} | {s['s']:.3f} | {s['rss_in_mb']:.0f} | {s['peak_mb']:.0f} | "
                   f"{s['peak_in_stage_mb']:.0f} |")
         print(f"| rest (output, between stages) | | {r['seconds'] - r['stages_s']:.3f} | | | |")
-    first = [_run_child(["--child-first", "640x480"]) for _ in range(repeat)]
-    f = min(first, key=lambda r: r["first_s"] - r["second_s"])
+    for kind, label in (("dense", "scipy importable"), ("no-scipy", "scipy hidden, as without the test extras")):
+        first = [_run_child(["--child-first", "640x480", "--kind", kind]) for _ in range(repeat)]
+        _first_line(min(first, key=lambda r: r["first_s"] - r["second_s"]), label)
+
+
+def _first_line(f: dict, label: str) -> None:
     print()
-    print("First call in a fresh process, numba cache warm (640x480 dense, no warm-up): "
+    print(f"First call in a fresh process, numba cache warm (640x480 dense, no warm-up; {label}): "
           f"import {f['import_s']:.2f} s; first solve {f['first_s']:.2f} s vs second {f['second_s']:.2f} s "
           f"(extra {f['first_s'] - f['second_s']:.2f} s, target ≤ 2); peak {f['first_peak_mb']:.0f} MB vs "
           f"{f['second_peak_mb']:.0f} MB (extra {f['first_peak_mb'] - f['second_peak_mb']:.0f} MB, target ≤ 60; "
@@ -484,6 +489,10 @@ def main() -> None:
         return
     if args.child_first:
         w, h = map(int, args.child_first.split("x"))
+        if args.kind == "no-scipy":
+            # as on an install without the test extras: numba's BLAS check imports scipy.linalg
+            # (19 MB, 0.2-0.3 s) at its first dispatch wherever scipy is importable
+            sys.modules["scipy"] = None  # type: ignore[assignment]
         print(json.dumps(child_first(h, w)))
         return
     if args.whole:

@@ -302,3 +302,33 @@ def test_stacked_baseline_implements_the_same_level():
         kw = dict(LEVEL, iterations=3, anchor=anchor)
         ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
         _close(ref, mod.stacked_level(d, n, cd, cn, image, K, **kw), 1e-10, 1e-10, 1e-10)
+
+
+@pytest.mark.parametrize("size", [(70, 90), (23, 7), (9, 41)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_row_blocks_equal_rows_bit_for_bit(size, dtype, monkeypatch):
+    """The D- and N-steps see a block of rows as one span per neighbour (``fast._block_span``):
+    a pixel whose neighbour lies past its row's end reads the next row there, at weight 0. The
+    results must be those of one span per row, bit for bit: every propagation x mean, both
+    anchors, holes (the D-step's fallback pass), the plane fit, widths below the largest offset."""
+    h, w = size
+    rng = np.random.default_rng(h * w)
+    image, K, d, n, cd, cn = _realish(3)
+    sl = (slice(0, h), slice(0, w))
+    scene = (image[sl], K, d[sl] * (rng.random((h, w)) > 0.2), n[sl], cd[sl], cn[sl])
+    d, n, cd, cn, image, K = _batch([scene], dtype)
+    cd, cn = cd * (d > 0), cn * (d > 0)
+
+    def run(block_pixels):
+        monkeypatch.setattr(fast, "BLOCK_PIXELS", block_pixels)
+        outs = [fast.normals_from_depth_numba(d, cd, image, K, LEVEL["offsets"], 5.0, 50.0)[:2]]
+        for anchor, propagation, mean in (("current", "plane", "depth"), ("initial", "plane", "inverse"),
+                                          ("current", "blend", "depth"), ("initial", "blend", "inverse")):
+            kw = dict(LEVEL, iterations=3, anchor=anchor, propagation=propagation, mean=mean, full_slope=0.5)
+            outs.append(_solve_level(d, n, cd, cn, image, K, backend="numba", **kw))
+        return outs
+
+    rows, blocks, whole = run(1), run(3 * w), run(10**9)  # one row a block; three; the whole map
+    for a, b, c in zip(rows, blocks, whole):
+        for x, y, z in zip(a, b, c):
+            assert torch.equal(x, y) and torch.equal(x, z)

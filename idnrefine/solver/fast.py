@@ -2,10 +2,12 @@
 
 The torch reference (``solve._solve_level`` with ``steps.d_step`` / ``steps.n_step``) builds
 ~20 full-size temporaries per neighbour and step. Here each step is one pass over the image that
-visits a pixel's 16 neighbours once and keeps every sum in row buffers that stay in L1:
+visits a pixel's 16 neighbours once and keeps every sum in per-block row buffers:
 
-* **CPU**: numba, ``prange`` over rows. Per row, neighbours outer and pixels inner, on 0-based
-  1-D row slices, branch-free (selects): LLVM vectorises these loops (AVX2/AVX-512). Indexing a
+* **CPU**: numba, ``prange`` over blocks of rows (the D- and N-steps: ``BLOCK_PIXELS`` pixels a
+  block, whose rows are one flat span per neighbour, :func:`_block_span`; elsewhere rows). Per
+  block, neighbours outer and pixels inner, on 0-based 1-D slices, branch-free (selects): LLVM
+  vectorises these loops (AVX2/AVX-512). Indexing a
   2-D array with a signed ``x + dx`` made numba emit a negative-index wrap-around test per load,
   which kept the loops scalar (4.7x slower, measured). The neighbour loops, the per-pixel
   epilogues (the D-step's means, the N-step's 2x2 solve), the affinity and the upsampling compute
@@ -295,16 +297,34 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                 _store_weights(out[ch_out, y], vals, bits, tmp)
 
 
-def _span(k, y, h, w, dys, dxs, ach, aat):
-    """Neighbour ``k`` of row ``y``: whether its row exists, ``dx``, its row ``yj``, the range
-    ``[x0, x1)`` of pixels of row ``y`` whose neighbour is inside the image, and where its
-    affinity is stored (channel, row, column offset; compact storage keeps "up"/"left" at ``j``)."""
+def _block_span(k, y0, y1, h, w, dys, dxs, aat, cut):
+    """Neighbour ``k`` of the rows ``[y0, y1)`` seen as one flat span: ``[lo, hi)`` in the block's
+    flat pixel numbers, and the flat offsets ``g`` of the neighbours' maps and ``ga`` of the
+    weights (compact storage keeps "up"/"left" at ``j``), both added to a block pixel number.
+
+    Rows whose neighbour row does not exist are left out; so are the first / last pixels whose
+    neighbour would lie before the first or after the last pixel of the maps. A pixel whose
+    neighbour is past its row's end stays in: its flat neighbour is a pixel of the next (or
+    previous) row, and its weight is 0 (``compact_affinity`` stores 0 for neighbours outside the
+    image), so it adds exactly +0 to every sum (all of them are >= 0). One span per neighbour
+    and block instead of one per row: each span costs the vectoriser's overlap checks and a
+    scalar remainder. ``cut`` (single-row blocks): cut the span to the pixels whose neighbour is
+    inside the row instead, which needs nothing of the weights.
+    """
     dy = dys[k]
     dx = dxs[k]
-    yj = y + dy
-    ay = yj if aat[k] else y
-    ao = dx if aat[k] else 0
-    return (yj >= 0) & (yj < h), dx, yj, max(0, -dx), min(w, w - dx), ach[k], ay, ao
+    ya = max(y0, -dy)
+    yb = min(y1, h - dy)
+    g = (y0 + dy) * w + dx
+    ga = g if aat[k] else y0 * w
+    lo = (ya - y0) * w
+    hi = (yb - y0) * w
+    if cut and hi > lo:  # one row: the pixels whose neighbour is inside it
+        lo = max(0, -dx)
+        hi = min(w, w - dx)
+    lo = max(lo, -g)
+    hi = min(hi, h * w - g)
+    return lo, hi, g, ga
 
 
 def _ray_step(kinv, dx, dy, step):
@@ -398,17 +418,20 @@ def _d_kernel(
     inverse,
     out_d,
     out_cd,
+    rows_per_block,
 ):
     """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
 
     ``blend`` > 0: ``propagation="blend"`` with that full-slope confidence (``steps.d_step``), 0: the
     paper's plane propagation. ``inverse``: ``mean="inverse"``, the weighted mean of inverse depths.
 
-    Per row, neighbours outer and pixels inner: the inner loop streams contiguous 0-based row
-    slices without bounds tests (each neighbour's valid x-range is cut in advance) and without
-    branches (selects), so LLVM vectorises it; per-pixel sums live in row buffers that stay in L1.
-    The neighbour loop and the epilogue compute in the maps' dtype (like the torch reference); the
-    prologue's rays in float64.
+    Per block of ``rows_per_block`` rows, neighbours outer and pixels inner: the inner loop streams
+    contiguous 0-based slices of the flat maps without bounds tests (each neighbour's span is cut
+    in advance, :func:`_block_span`) and without branches (selects), so LLVM vectorises it;
+    per-pixel sums live in the block's buffers. One span per block and neighbour rather than per
+    row: each span pays the vectoriser's overlap checks and a scalar remainder (D-step 0.78-0.81x
+    at 640x480, 0.94-0.96x at 2048x2048, bit-identical). The neighbour loop and the epilogue compute
+    in the maps' dtype (like the torch reference); the prologue's rays in float64, per row.
     """
     h, w = depth.shape
     nk = dys.shape[0]
@@ -433,73 +456,94 @@ def _d_kernel(
     tenth, dec, ceps = cst[6], cst[7], cst[8]
     blended = blend > 0.0  # propagation="blend": only a flag now (each mode has its own loop)
     xs = np.arange(w).astype(np.float64)
-    for y_ in prange(h):
-        y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
-        rx = np.empty(w, dt)
-        ry = np.empty(w, dt)
-        rz = np.empty(w, dt)
-        lim = np.empty(w, dt)
-        num = np.empty(w, dt)
-        den = np.empty(w, dt)
-        vouch = np.zeros(w, dt)
-        total = np.zeros(w, dt)
-        fb_num = np.zeros(w, dt)
-        fb_den = np.zeros(w, dt)
-        fb_vouch = np.zeros(w, dt)
+    # blocks of rows as one span per neighbour (see _block_span): rows_per_block 1 cuts each span
+    # to the pixels whose neighbour is inside the row, as any affinity needs
+    nr_max = max(1, min(rows_per_block, h))
+    n_blocks = (h + nr_max - 1) // nr_max
+    hw = h * w
+    DF = depth.reshape(hw)
+    NXF = normal[0].reshape(hw)
+    NYF = normal[1].reshape(hw)
+    NZF = normal[2].reshape(hw)
+    CDF = cd.reshape(hw)
+    CNF = cn.reshape(hw)
+    AF = aff.reshape(aff.shape[0], hw)
+    for b_ in prange(n_blocks):
+        b = np.int64(b_)  # prange's index may be unsigned: uint64 + int64 would be float64
+        y0 = b * nr_max
+        y1 = min(y0 + nr_max, h)
+        n = (y1 - y0) * w
+        rx = np.empty(n, dt)
+        ry = np.empty(n, dt)
+        rz = np.empty(n, dt)
+        lim = np.empty(n, dt)
+        num = np.empty(n, dt)
+        den = np.empty(n, dt)
+        vouch = np.zeros(n, dt)
+        total = np.zeros(n, dt)
+        fb_num = np.zeros(n, dt)
+        fb_den = np.zeros(n, dt)
+        fb_vouch = np.zeros(n, dt)
         step = np.empty(3, dt)
-        DR = depth[y]
-        CDR = cd[y]
-        ADR = ad[y]
-        ACR = ac[y]
-        c0 = kinv[0, 1] * y + kinv[0, 2]
-        c1 = kinv[1, 1] * y + kinv[1, 2]
-        c2 = kinv[2, 1] * y + kinv[2, 2]
         n_holes = 0
-        # row slices and float columns (an int-to-float per lane does not vectorise): this loop
-        # vectorises; the same float64 arithmetic as per pixel
-        for x in range(w):
-            n_holes += 1 if DR[x] <= 0.0 else 0
-            fx = xs[x]
-            qx = kinv[0, 0] * fx + c0
-            qy = kinv[1, 0] * fx + c1
-            qz = kinv[2, 0] * fx + c2
-            rx[x] = qx
-            ry[x] = qy
-            rz[x] = qz
-            lim[x] = -plane_eps * math.sqrt(max(qx * qx + qy * qy + qz * qz, 1e-20))
-            a_c = alpha * np.float64(ACR[x])
-            a_d = np.float64(ADR[x])
-            num[x] = a_c * ((1.0 / (a_d if a_d > 0.0 else 1.0) if a_d > 0.0 else 0.0) if inverse else a_d)
-            den[x] = a_c
+        for y in range(y0, y1):
+            o = (y - y0) * w
+            DR = depth[y]
+            ADR = ad[y]
+            ACR = ac[y]
+            c0 = kinv[0, 1] * y + kinv[0, 2]
+            c1 = kinv[1, 1] * y + kinv[1, 2]
+            c2 = kinv[2, 1] * y + kinv[2, 2]
+            RXr = rx[o : o + w]
+            RYr = ry[o : o + w]
+            RZr = rz[o : o + w]
+            LIMr = lim[o : o + w]
+            NUMr = num[o : o + w]
+            DENr = den[o : o + w]
+            # row slices and float columns (an int-to-float per lane does not vectorise): this loop
+            # vectorises; the same float64 arithmetic as per pixel
+            for x in range(w):
+                n_holes += 1 if DR[x] <= 0.0 else 0
+                fx = xs[x]
+                qx = kinv[0, 0] * fx + c0
+                qy = kinv[1, 0] * fx + c1
+                qz = kinv[2, 0] * fx + c2
+                RXr[x] = qx
+                RYr[x] = qy
+                RZr[x] = qz
+                LIMr[x] = -plane_eps * math.sqrt(max(qx * qx + qy * qy + qz * qz, 1e-20))
+                a_c = alpha * np.float64(ACR[x])
+                a_d = np.float64(ADR[x])
+                NUMr[x] = a_c * ((1.0 / (a_d if a_d > 0.0 else 1.0) if a_d > 0.0 else 0.0) if inverse else a_d)
+                DENr[x] = a_c
         holes = n_holes > 0
         for k in range(nk):
-            exists, dx, yj, x0, x1, c, ay, ao = _span(k, y, h, w, dys, dxs, ach, aat)
-            if not exists:
-                continue  # the neighbour row does not exist: weight 0 in every sum
+            lo, hi, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, nr_max == 1)
+            if hi <= lo:
+                continue  # no pixel of the block has this neighbour: weight 0 in every sum
+            dx = dxs[k]
             # ray of j as r_i + K^-1 (dx, dy, 0), like the reference
             sx, sy, sz = _ray_step(kinv, dx, dys[k], step)
-            # 0-based 1-D row slices: numba's negative-index wrap-around test on a signed
-            # ``x + dx`` is a branch per load that kept LLVM from vectorising (4.7x, measured)
-            j0 = x0 + dx
-            j1 = x1 + dx
-            A = aff[c, ay, x0 + ao : x1 + ao]  # weights: _weight(A[i]) (bfloat16 or float)
-            DJ = depth[yj, j0:j1]
-            NX = normal[0, yj, j0:j1]
-            NY = normal[1, yj, j0:j1]
-            NZ = normal[2, yj, j0:j1]
-            CD = cd[yj, j0:j1]
-            CN = cn[yj, j0:j1]
-            RX = rx[x0:x1]
-            RY = ry[x0:x1]
-            RZ = rz[x0:x1]
-            LIM = lim[x0:x1]
-            NUM = num[x0:x1]
-            DEN = den[x0:x1]
-            VO = vouch[x0:x1]
-            FN = fb_num[x0:x1]
-            FD = fb_den[x0:x1]
-            FV = fb_vouch[x0:x1]
-            TO = total[x0:x1]
+            # 0-based 1-D slices: numba's negative-index wrap-around test on a signed index is a
+            # branch per load that kept LLVM from vectorising (4.7x, measured)
+            A = AF[ach[k], ga + lo : ga + hi]  # weights: _weight(A[i]) (bfloat16 or float)
+            DJ = DF[g + lo : g + hi]
+            NX = NXF[g + lo : g + hi]
+            NY = NYF[g + lo : g + hi]
+            NZ = NZF[g + lo : g + hi]
+            CD = CDF[g + lo : g + hi]
+            CN = CNF[g + lo : g + hi]
+            RX = rx[lo:hi]
+            RY = ry[lo:hi]
+            RZ = rz[lo:hi]
+            LIM = lim[lo:hi]
+            NUM = num[lo:hi]
+            DEN = den[lo:hi]
+            VO = vouch[lo:hi]
+            FN = fb_num[lo:hi]
+            FD = fb_den[lo:hi]
+            FV = fb_vouch[lo:hi]
+            TO = total[lo:hi]
             rows = (A, DJ, NX, NY, NZ, CD, CN, RX, RY, RZ, LIM, NUM, DEN, VO, TO)
             cs = (sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full)
             # the loop specialised per mode (_d_sums): D-step 0.83x for the plane propagation
@@ -514,9 +558,9 @@ def _d_kernel(
                 _d_sums(rows, cs, False, False)
             if holes:
                 # the fallback of a pixel without depth that no plane reached: the mean depth of
-                # the neighbours that have one. Only rows with such a pixel need it (few, after
+                # the neighbours that have one. Only blocks with such a pixel need it (few, after
                 # the first iterations), so it is a second pass rather than 3 more sums in the first
-                for i in range(x1 - x0):
+                for i in range(hi - lo):
                     a = _weight(A[i])
                     d_j = DJ[i]
                     ok = _plane_test(
@@ -535,27 +579,40 @@ def _d_kernel(
                     FV[i] += CD[i] * a if fb > zero else zero
         # epilogue without branches (selects; a discarded division by 0 is harmless under
         # error_model="numpy"), so that it vectorises too; in the maps' dtype (8 lanes, not 4)
-        for x in range(w):
-            d_i = DR[x]
-            nm = num[x]
-            dn = den[x]
-            fn = fb_num[x]
-            fd = fb_den[x]
-            if inverse:  # weights over weighted inverse depths
-                nm, dn, fn, fd = dn, nm, fd, fn
-            tt = total[x]
-            has = (dn > zero) & (nm > zero) if inverse else dn > zero
-            use_fb = (has ^ True) & (d_i <= zero) & (fd > zero)
-            new = nm / (dn if has else one) if has else d_i
-            new = fn / (fd if use_fb else one) if use_fb else new
-            v = tenth * fb_vouch[x] if use_fb else vouch[x]
-            sup = v / (tt if tt > zero else one) if tt > zero else zero
-            sup = dec * min(max(sup, zero), one)
-            c_i = CDR[x]
-            kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
-            out_d[y, x] = new
-            # has_depth is "depth > 0" of the stored map
-            out_cd[y, x] = kept if new > zero else zero
+        for y in range(y0, y1):
+            o = (y - y0) * w
+            DR = depth[y]
+            CDR = cd[y]
+            NUMr = num[o : o + w]
+            DENr = den[o : o + w]
+            FNr = fb_num[o : o + w]
+            FDr = fb_den[o : o + w]
+            FVr = fb_vouch[o : o + w]
+            VOr = vouch[o : o + w]
+            TOr = total[o : o + w]
+            OD = out_d[y]
+            OCD = out_cd[y]
+            for x in range(w):
+                d_i = DR[x]
+                nm = NUMr[x]
+                dn = DENr[x]
+                fn = FNr[x]
+                fd = FDr[x]
+                if inverse:  # weights over weighted inverse depths
+                    nm, dn, fn, fd = dn, nm, fd, fn
+                tt = TOr[x]
+                has = (dn > zero) & (nm > zero) if inverse else dn > zero
+                use_fb = (has ^ True) & (d_i <= zero) & (fd > zero)
+                new = nm / (dn if has else one) if has else d_i
+                new = fn / (fd if use_fb else one) if use_fb else new
+                v = tenth * FVr[x] if use_fb else VOr[x]
+                sup = v / (tt if tt > zero else one) if tt > zero else zero
+                sup = dec * min(max(sup, zero), one)
+                c_i = CDR[x]
+                kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
+                OD[x] = new
+                # has_depth is "depth > 0" of the stored map
+                OCD[x] = kept if new > zero else zero
 
 
 def _fit_terms(a, d_j, c_j, d_i, sc, g, rx, ry, rz, sx, sy, sz):
@@ -567,17 +624,19 @@ def _fit_terms(a, d_j, c_j, d_i, sc, g, rx, ry, rz, sx, sy, sz):
 
 
 def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
-    """Adds neighbour ``nb = (affinity channel, row, column offset, its row, dx, K^-1 (dx, dy, 0))``
-    of pixels ``[x0, x1)`` of the row to the plane-fit sums ``sums``; ``own``: the row's depth,
-    footprint scales and rays. 0-based 1-D row slices, so that the loop vectorises (:func:`_d_kernel`)."""
+    """Adds neighbour ``nb = (affinity channel, weights' flat offset, maps' flat offset,
+    K^-1 (dx, dy, 0))`` of the block's pixels ``[x0, x1)`` to the plane-fit sums ``sums``; ``aff``
+    ``(C, H W)``, ``depth``, ``cd`` ``(H W,)`` (flat maps, :func:`_block_span`); ``own``: the block's
+    depth, footprint scales and rays. 0-based 1-D slices, so that the loop vectorises
+    (:func:`_d_kernel`)."""
     if x1 <= x0:
         return
-    c, ay, ao, yj, dx, sx, sy, sz = nb
+    c, ga, g, sx, sy, sz = nb
     DIr, SCr, DSr, RXr, RYr, RZr = own
     s11, s12, s22, t1, t2, szz, sw, total = sums
-    A = aff[c, ay, x0 + ao : x1 + ao]  # weights: _weight(A[i]) (bfloat16 or float)
-    DJ = depth[yj, x0 + dx : x1 + dx]
-    CD = cd[yj, x0 + dx : x1 + dx]
+    A = aff[c, ga + x0 : ga + x1]  # weights: _weight(A[i]) (bfloat16 or float)
+    DJ = depth[g + x0 : g + x1]
+    CD = cd[g + x0 : g + x1]
     DI = DIr[x0:x1]
     SC = SCr[x0:x1]
     DS = DSr[x0:x1]
@@ -607,16 +666,16 @@ def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
 
 def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
     """:func:`_fit_one` for two neighbours in one pass (the first's terms added first, as two passes)."""
-    c, ay, ao, yj, dx, sx, sy, sz = nb
-    c2, ay2, ao2, yj2, dx2, tx, ty, tz = nb2
+    c, ga, g, sx, sy, sz = nb
+    c2, ga2, g2, tx, ty, tz = nb2
     DIr, SCr, DSr, RXr, RYr, RZr = own
     s11, s12, s22, t1, t2, szz, sw, total = sums
-    A = aff[c, ay, x0 + ao : x1 + ao]
-    DJ = depth[yj, x0 + dx : x1 + dx]
-    CD = cd[yj, x0 + dx : x1 + dx]
-    A2 = aff[c2, ay2, x0 + ao2 : x1 + ao2]
-    DJ2 = depth[yj2, x0 + dx2 : x1 + dx2]
-    CD2 = cd[yj2, x0 + dx2 : x1 + dx2]
+    A = aff[c, ga + x0 : ga + x1]
+    DJ = depth[g + x0 : g + x1]
+    CD = cd[g + x0 : g + x1]
+    A2 = aff[c2, ga2 + x0 : ga2 + x1]
+    DJ2 = depth[g2 + x0 : g2 + x1]
+    CD2 = cd[g2 + x0 : g2 + x1]
     DI = DIr[x0:x1]
     SC = SCr[x0:x1]
     DS = DSr[x0:x1]
@@ -681,22 +740,34 @@ def _n_kernel(
     fit_spread,
     conf_eps,
     fit,
+    rows_per_block,
 ):
     """One N-step + ``_evolve`` of conf_n on the new depth; ``normal`` and ``cn`` in place.
 
     ``fit=True`` is ``geometry.normals_from_depth`` instead (no data term, the pixel's own weight
     ignored, ``normal`` holding the fallback): ``cn`` becomes the fit's support.
 
-    Loop structure as :func:`_d_kernel`: the weighted moment sums of the plane fit in row buffers
-    (maps' dtype), the 2x2 solve per pixel in the maps' dtype too and without branches.
+    Loop structure as :func:`_d_kernel` (blocks of rows, one span per neighbour): the weighted
+    moment sums of the plane fit in the block's buffers (maps' dtype), the 2x2 solve per pixel and
+    row in the maps' dtype too and without branches.
     """
     h, w = depth.shape
     nk = dys.shape[0]
     dt = depth.dtype
     xs = np.arange(w).astype(dt)  # column numbers as floats (int64-to-float does not vectorise)
     xs64 = np.arange(w).astype(np.float64)
-    for y_ in prange(h):
-        y = np.int64(y_)
+    # blocks of rows as one span per neighbour (_block_span, as in _d_kernel)
+    nr_max = max(1, min(rows_per_block, h))
+    n_blocks = (h + nr_max - 1) // nr_max
+    hw = h * w
+    DF = depth.reshape(hw)
+    CDF = cd.reshape(hw)
+    AF = aff.reshape(aff.shape[0], hw)
+    for b_ in prange(n_blocks):
+        b = np.int64(b_)
+        y0 = b * nr_max
+        y1 = min(y0 + nr_max, h)
+        n = (y1 - y0) * w
         # constants in the maps' dtype: a Python float would promote a float32 loop to float64
         cst = np.empty(17, dt)
         cst[0] = 0.0
@@ -712,161 +783,179 @@ def _n_kernel(
         cst[10] = math.inf
         zero, one, two, lim, tiny, alp, dec = cst[0], cst[1], cst[2], cst[3], cst[4], cst[5], cst[6]
         rel, fsp, ceps, inf = cst[7], cst[8], cst[9], cst[10]
-        rx = np.empty(w, dt)
-        ry = np.empty(w, dt)
-        rz = np.empty(w, dt)
-        scale = np.empty(w, dt)
-        dscale = np.empty(w, dt)
-        s11 = np.zeros(w, dt)
-        s12 = np.zeros(w, dt)
-        s22 = np.zeros(w, dt)
-        t1 = np.zeros(w, dt)
-        t2 = np.zeros(w, dt)
-        szz = np.zeros(w, dt)
-        sw = np.zeros(w, dt)
-        total = np.zeros(w, dt)
+        rx = np.empty(n, dt)
+        ry = np.empty(n, dt)
+        rz = np.empty(n, dt)
+        scale = np.empty(n, dt)
+        dscale = np.empty(n, dt)
+        s11 = np.zeros(n, dt)
+        s12 = np.zeros(n, dt)
+        s22 = np.zeros(n, dt)
+        t1 = np.zeros(n, dt)
+        t2 = np.zeros(n, dt)
+        szz = np.zeros(n, dt)
+        sw = np.zeros(n, dt)
+        total = np.zeros(n, dt)
         step = np.empty(3, dt)
-        DR = depth[y]
-        q0 = kinv[0, 1] * y + kinv[0, 2]
-        q1 = kinv[1, 1] * y + kinv[1, 2]
-        q2 = kinv[2, 1] * y + kinv[2, 2]
-        for x in range(w):  # float columns: an int-to-float per lane does not vectorise
-            d_i = np.float64(DR[x])
-            fx = xs64[x]
-            rx[x] = kinv[0, 0] * fx + q0
-            ry[x] = kinv[1, 0] * fx + q1
-            rz[x] = kinv[2, 0] * fx + q2
-            sc = focal / (d_i if d_i > 0.0 else 1.0)
-            scale[x] = sc
-            dscale[x] = d_i * sc  # focal, or 0 without depth
+        for y in range(y0, y1):
+            o = (y - y0) * w
+            DR = depth[y]
+            q0 = kinv[0, 1] * y + kinv[0, 2]
+            q1 = kinv[1, 1] * y + kinv[1, 2]
+            q2 = kinv[2, 1] * y + kinv[2, 2]
+            RXr = rx[o : o + w]
+            RYr = ry[o : o + w]
+            RZr = rz[o : o + w]
+            SCr = scale[o : o + w]
+            DSr = dscale[o : o + w]
+            for x in range(w):  # float columns: an int-to-float per lane does not vectorise
+                d_i = np.float64(DR[x])
+                fx = xs64[x]
+                RXr[x] = kinv[0, 0] * fx + q0
+                RYr[x] = kinv[1, 0] * fx + q1
+                RZr[x] = kinv[2, 0] * fx + q2
+                sc = focal / (d_i if d_i > 0.0 else 1.0)
+                SCr[x] = sc
+                DSr[x] = d_i * sc  # focal, or 0 without depth
         sums = (s11, s12, s22, t1, t2, szz, sw, total)
-        own = (depth[y], scale, dscale, rx, ry, rz)
+        own = (DF[y0 * w : y1 * w], scale, dscale, rx, ry, rz)
+        cut = nr_max == 1
         k = 0
         while k < nk:
-            exists, dx, yj, x0, x1, c, ay, ao = _span(k, y, h, w, dys, dxs, ach, aat)
-            sx, sy, sz = _ray_step(kinv, dx, dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
+            x0, x1, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
+            sx, sy, sz = _ray_step(kinv, dxs[k], dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
             # a neighbour and the opposite one (the next in the table) in one pass where both
             # exist: the pixel's own values and the 8 sums are loaded and stored once for two (the
             # loop is bound by its loads and stores); the same sums in the same order as two passes
             k += 1
-            if not exists:
+            if x1 <= x0:
                 continue
-            nb = (c, ay, ao, yj, dx, sx, sy, sz)
+            nb = (ach[k - 1], ga, g, sx, sy, sz)
             lo = hi = x1  # the range both exist in: none
-            if k < nk and dys[k] == -dys[k - 1] and dxs[k] == -dx:
-                exists2, dx2, yj2, x02, x12, ch2, ay2, ao2 = _span(k, y, h, w, dys, dxs, ach, aat)
-                if exists2 and min(x1, x12) > max(x0, x02):
-                    tx, ty, tz = _ray_step(kinv, dx2, dys[k], step)
-                    nb2 = (ch2, ay2, ao2, yj2, dx2, tx, ty, tz)
+            if k < nk and dys[k] == -dys[k - 1] and dxs[k] == -dxs[k - 1]:
+                x02, x12, g2, ga2 = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
+                if x12 > x02 and min(x1, x12) > max(x0, x02):
+                    tx, ty, tz = _ray_step(kinv, dxs[k], dys[k], step)
+                    nb2 = (ach[k], ga2, g2, tx, ty, tz)
                     k += 1
                     lo = max(x0, x02)
                     hi = min(x1, x12)
-                    _fit_pair(aff, depth, cd, own, sums, lo, hi, nb, nb2)
+                    _fit_pair(AF, DF, CDF, own, sums, lo, hi, nb, nb2)
                     # outside [lo, hi) at most one of the two exists
-                    _fit_one(aff, depth, cd, own, sums, x02, lo, nb2)
-                    _fit_one(aff, depth, cd, own, sums, hi, x12, nb2)
-            _fit_one(aff, depth, cd, own, sums, x0, lo, nb)
-            _fit_one(aff, depth, cd, own, sums, hi, x1, nb)
-        # epilogue: 0-based row slices in, row buffers out (copied back below), selects instead of
-        # branches and reciprocals instead of repeated divisions: it vectorises (20.9 -> 8.1 ms for
-        # the whole N-step at 640x480, one thread). With anchor="current" ``an`` IS ``normal``: every
-        # pixel reads its prior before the copy-back, as in the reference.
-        N0 = normal[0, y]
-        N1 = normal[1, y]
-        N2 = normal[2, y]
-        AN0 = an[0, y]
-        AN1 = an[1, y]
-        AN2 = an[2, y]
-        ANC = anc[y]
-        CDR = cd[y]
-        CNR = cn[y]
+                    _fit_one(AF, DF, CDF, own, sums, x02, lo, nb2)
+                    _fit_one(AF, DF, CDF, own, sums, hi, x12, nb2)
+            _fit_one(AF, DF, CDF, own, sums, x0, lo, nb)
+            _fit_one(AF, DF, CDF, own, sums, hi, x1, nb)
+        # epilogue per row: 0-based row slices in, row buffers out (copied back below), selects
+        # instead of branches and reciprocals instead of repeated divisions: it vectorises (20.9 ->
+        # 8.1 ms for the whole N-step at 640x480, one thread). With anchor="current" ``an`` IS
+        # ``normal``: every pixel reads its prior before the copy-back, as in the reference.
         o0 = np.empty(w, dt)
         o1 = np.empty(w, dt)
         o2 = np.empty(w, dt)
         oc = np.empty(w, dt)
         gd = np.empty(w, dt)
         cis = np.empty(w, dt)
-        # the 2x2 solve in the maps' dtype: in float64 it was half of the N-step's time at 4 MP
-        # (4-wide divisions and a square root per pixel); the float32 torch reference solves in
-        # float32 too. Constants in that dtype (a Python float would promote the loop)
-        cst[11] = kinv[0, 0]
-        cst[12] = kinv[1, 0]
-        cst[13] = kinv[2, 0]
-        cst[14] = kinv[0, 1] * y + kinv[0, 2]
-        cst[15] = kinv[1, 1] * y + kinv[1, 2]
-        cst[16] = kinv[2, 1] * y + kinv[2, 2]
-        k00, k10, k20, c0, c1, c2 = cst[11], cst[12], cst[13], cst[14], cst[15], cst[16]
-        for x in range(w):
-            d_i = DR[x]
-            valid = d_i > zero
-            fx = xs[x]
-            ux = k00 * fx + c0
-            uy = k10 * fx + c1
-            uz = k20 * fx + c2
-            m11 = s11[x]
-            m12 = s12[x]
-            m22 = s22[x]
-            m1 = t1[x]
-            m2 = t2[x]
-            mzz = szz[x]
-            a_hat, b_hat = _slopes_t(AN0[x], AN1[x], AN2[x], lim, tiny, one)
-            prior = alp * ANC[x]
-            ci = (one if fit else CDR[x]) if valid else zero
-            a11 = prior + ci * m11
-            a12 = ci * m12
-            a22 = prior + ci * m22
-            b1 = prior * a_hat + ci * m1
-            b2 = prior * b_hat + ci * m2
-            s = a11 + a22
-            good = valid & (s > zero) & (abs(s) < inf)
-            det = a11 * a22 - a12 * a12
-            # det of the trace-normalised system > rel_eps, without dividing by the trace first
-            good = good & (det > rel * s * s) & (abs(det) < inf)
-            rd = one / (det if good else one)
-            sa = min(max((a22 * b1 - a12 * b2) * rd, -lim), lim)
-            sb = min(max((a11 * b2 - a12 * b1) * rd, -lim), lim)
-            inv = one / math.sqrt(sa * sa + sb * sb + one)
-            flip = (sa * ux + sb * uy - uz) > zero  # orient_to_camera
-            inv = -inv if flip else inv
-            v0 = sa * inv if good else N0[x]
-            v1 = sb * inv if good else N1[x]
-            v2 = -inv if good else N2[x]
-            o0[x] = v0
-            o1[x] = v1
-            o2[x] = v2
-            gd[x] = one if good else zero
-            cis[x] = ci
-        for x in range(w):
-            # the confidence in a second pass: one loop kept 40 values on the stack per 8 pixels
-            # (register pressure, from the assembly); split, the N-step 0.95-0.97x at 2048²
-            good = gd[x] > zero
-            ci = cis[x]
-            valid = DR[x] > zero
-            v0 = o0[x]
-            v1 = o1[x]
-            v2 = o2[x]
-            m11 = s11[x]
-            m12 = s12[x]
-            m22 = s22[x]
-            m1 = t1[x]
-            m2 = t2[x]
-            mzz = szz[x]
-            qa, qb = _slopes_t(v0, v1, v2, lim, tiny, one)
-            res = qa * qa * m11 + two * qa * qb * m12 + qb * qb * m22 - two * qa * m1 - two * qb * m2 + mzz
-            spread = m11 + m22
-            sfs = (spread if spread > zero else one) * fsp
-            q = sfs / (sfs + max(res, zero)) if spread > zero else zero  # 1 / (1 + res / sfs)
-            tt = total[x]
-            mean_j = sw[x] / (tt if tt > zero else one) if tt > zero else zero
-            sup = dec * min(max(min(ci, mean_j) * q, zero), one)
-            c_i = CNR[x]
-            kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
-            support = min(max(mean_j * q, zero), one) if good else zero
-            oc[x] = support if fit else (kept if valid else zero)
-        N0[:] = o0
-        N1[:] = o1
-        N2[:] = o2
-        CNR[:] = oc
+        for y in range(y0, y1):
+            o = (y - y0) * w
+            DR = depth[y]
+            N0 = normal[0, y]
+            N1 = normal[1, y]
+            N2 = normal[2, y]
+            AN0 = an[0, y]
+            AN1 = an[1, y]
+            AN2 = an[2, y]
+            ANC = anc[y]
+            CDR = cd[y]
+            CNR = cn[y]
+            S11r = s11[o : o + w]
+            S12r = s12[o : o + w]
+            S22r = s22[o : o + w]
+            T1r = t1[o : o + w]
+            T2r = t2[o : o + w]
+            SZZr = szz[o : o + w]
+            SWr = sw[o : o + w]
+            TOr = total[o : o + w]
+            # the 2x2 solve in the maps' dtype: in float64 it was half of the N-step's time at 4 MP
+            # (4-wide divisions and a square root per pixel); the float32 torch reference solves in
+            # float32 too. Constants in that dtype (a Python float would promote the loop)
+            cst[11] = kinv[0, 0]
+            cst[12] = kinv[1, 0]
+            cst[13] = kinv[2, 0]
+            cst[14] = kinv[0, 1] * y + kinv[0, 2]
+            cst[15] = kinv[1, 1] * y + kinv[1, 2]
+            cst[16] = kinv[2, 1] * y + kinv[2, 2]
+            k00, k10, k20, c0, c1, c2 = cst[11], cst[12], cst[13], cst[14], cst[15], cst[16]
+            for x in range(w):
+                d_i = DR[x]
+                valid = d_i > zero
+                fx = xs[x]
+                ux = k00 * fx + c0
+                uy = k10 * fx + c1
+                uz = k20 * fx + c2
+                m11 = S11r[x]
+                m12 = S12r[x]
+                m22 = S22r[x]
+                m1 = T1r[x]
+                m2 = T2r[x]
+                a_hat, b_hat = _slopes_t(AN0[x], AN1[x], AN2[x], lim, tiny, one)
+                prior = alp * ANC[x]
+                ci = (one if fit else CDR[x]) if valid else zero
+                a11 = prior + ci * m11
+                a12 = ci * m12
+                a22 = prior + ci * m22
+                b1 = prior * a_hat + ci * m1
+                b2 = prior * b_hat + ci * m2
+                s = a11 + a22
+                good = valid & (s > zero) & (abs(s) < inf)
+                det = a11 * a22 - a12 * a12
+                # det of the trace-normalised system > rel_eps, without dividing by the trace first
+                good = good & (det > rel * s * s) & (abs(det) < inf)
+                rd = one / (det if good else one)
+                sa = min(max((a22 * b1 - a12 * b2) * rd, -lim), lim)
+                sb = min(max((a11 * b2 - a12 * b1) * rd, -lim), lim)
+                inv = one / math.sqrt(sa * sa + sb * sb + one)
+                flip = (sa * ux + sb * uy - uz) > zero  # orient_to_camera
+                inv = -inv if flip else inv
+                v0 = sa * inv if good else N0[x]
+                v1 = sb * inv if good else N1[x]
+                v2 = -inv if good else N2[x]
+                o0[x] = v0
+                o1[x] = v1
+                o2[x] = v2
+                gd[x] = one if good else zero
+                cis[x] = ci
+            for x in range(w):
+                # the confidence in a second pass: one loop kept 40 values on the stack per 8 pixels
+                # (register pressure, from the assembly); split, the N-step 0.95-0.97x at 2048²
+                good = gd[x] > zero
+                ci = cis[x]
+                valid = DR[x] > zero
+                v0 = o0[x]
+                v1 = o1[x]
+                v2 = o2[x]
+                m11 = S11r[x]
+                m12 = S12r[x]
+                m22 = S22r[x]
+                m1 = T1r[x]
+                m2 = T2r[x]
+                mzz = SZZr[x]
+                qa, qb = _slopes_t(v0, v1, v2, lim, tiny, one)
+                res = qa * qa * m11 + two * qa * qb * m12 + qb * qb * m22 - two * qa * m1 - two * qb * m2 + mzz
+                spread = m11 + m22
+                sfs = (spread if spread > zero else one) * fsp
+                q = sfs / (sfs + max(res, zero)) if spread > zero else zero  # 1 / (1 + res / sfs)
+                tt = TOr[x]
+                mean_j = SWr[x] / (tt if tt > zero else one) if tt > zero else zero
+                sup = dec * min(max(min(ci, mean_j) * q, zero), one)
+                c_i = CNR[x]
+                kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
+                support = min(max(mean_j * q, zero), one) if good else zero
+                oc[x] = support if fit else (kept if valid else zero)
+            N0[:] = o0
+            N1[:] = o1
+            N2[:] = o2
+            CNR[:] = oc
 
 
 def _upsample_kernel(
@@ -1164,7 +1253,7 @@ if HAVE_NUMBA:
     _fit_terms = njit(cache=True, inline="always", error_model="numpy")(_fit_terms)
     _fit_one = njit(cache=True, inline="always", error_model="numpy")(_fit_one)
     _fit_pair = njit(cache=True, inline="always", error_model="numpy")(_fit_pair)
-    _span = njit(cache=True, inline="always", error_model="numpy")(_span)
+    _block_span = njit(cache=True, inline="always", error_model="numpy")(_block_span)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
     _d_sums = njit(cache=True, inline="always", error_model="numpy")(_d_sums)
@@ -1177,6 +1266,17 @@ if HAVE_NUMBA:
 
 
 # ------------------------------------------------------------------------------- host side
+
+
+#: pixels per block of the D- and N-steps (whose rows are one span per neighbour, ``_block_span``):
+#: against one row a span, 0.78-0.82x at 640x480 (12 rows), 0.92-0.96x at 2048x2048 (4 rows);
+#: 16384 (8 rows) no better there (0.96-0.97x)
+BLOCK_PIXELS = 8192
+
+
+def block_rows(w: int) -> int:
+    """Rows per block for maps ``w`` pixels wide (at least 1)."""
+    return max(1, BLOCK_PIXELS // max(1, w))
 
 
 def neighbour_table(offsets: Sequence[int], compact: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -1338,6 +1438,7 @@ def normals_from_depth_numba(
                 FIT_SPREAD,
                 CONF_EPS,
                 True,
+                block_rows(d.shape[1]),
             )
         maps.append(aff)
         outs.append((n, sup))
@@ -1412,6 +1513,8 @@ def solve_level_numba(
             dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
         kinv = kinv_t[i].detach().cpu().numpy()
         f = float(focal[i])
+        # rows per span: a full affinity given by a caller may weigh neighbours outside the image
+        rows = block_rows(d.shape[1]) if isinstance(affinity, CompactAffinity) or affinity is None else 1
         if anchor == "initial":
             d0, cd0, n0, cn0 = arr(depth[:, 0]), arr(conf_d[:, 0]), arr(normal), arr(conf_n[:, 0])
         d_next = np.empty_like(d)
@@ -1441,6 +1544,7 @@ def solve_level_numba(
                     mean == "inverse",
                     d_next,
                     cd_next,
+                    rows,
                 )
             d, d_next = d_next, d
             cd, cd_next = cd_next, cd
@@ -1467,6 +1571,7 @@ def solve_level_numba(
                     FIT_SPREAD,
                     CONF_EPS,
                     False,
+                    rows,
                 )
         del d_next, cd_next
         outs.append((d, n, cd, cn))
