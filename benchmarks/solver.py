@@ -372,8 +372,8 @@ def whole_report(cases: list[str], repeat: int) -> None:
             print(f"| {s['stage']} | {s['calls']} | {s['s']:.3f} | {s['rss_in_mb']:.0f} | {s['peak_mb']:.0f} | "
                   f"{s['peak_in_stage_mb']:.0f} |")
         print(f"| rest (output, between stages) | | {r['seconds'] - r['stages_s']:.3f} | | | |")
-    for kind, label in (("dense", "scipy importable"), ("no-scipy", "scipy hidden, as without the test extras")):
-        first = [_run_child(["--child-first", "640x480", "--kind", kind]) for _ in range(repeat)]
+    for extra, label in (([], "scipy importable"), (["--no-scipy"], "scipy hidden, as without the test extras")):
+        first = [_run_child(["--child-first", "640x480", *extra]) for _ in range(repeat)]
         _first_line(min(first, key=lambda r: r["first_s"] - r["second_s"]), label)
 
 
@@ -474,6 +474,7 @@ def main() -> None:
     ap.add_argument("--child-first", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--kind", default="dense", help=argparse.SUPPRESS)
     ap.add_argument("--stages", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--no-scipy", action="store_true", help=argparse.SUPPRESS)  # with --child-first
     args = ap.parse_args()
     if args.child:
         w, h = map(int, args.child.split("x"))
@@ -489,7 +490,7 @@ def main() -> None:
         return
     if args.child_first:
         w, h = map(int, args.child_first.split("x"))
-        if args.kind == "no-scipy":
+        if args.no_scipy:
             # as on an install without the test extras: numba's BLAS check imports scipy.linalg
             # (19 MB, 0.2-0.3 s) at its first dispatch wherever scipy is importable
             sys.modules["scipy"] = None  # type: ignore[assignment]

@@ -327,6 +327,20 @@ def _block_span(k, y0, y1, h, w, dys, dxs, aat, cut):
     return lo, hi, g, ga
 
 
+def _block_count(rows_per_block, h):
+    """Rows per block (at least 1, at most ``h``) and the number of blocks of an ``h``-row map."""
+    nr = max(1, min(rows_per_block, h))
+    return nr, (h + nr - 1) // nr
+
+
+def _block(b_, nr, h, w):
+    """Block ``b_`` of ``nr``-row blocks: its rows ``[y0, y1)``, its pixel count, and whether its
+    spans are cut to their row (single-row blocks, :func:`_block_span`)."""
+    y0 = np.int64(b_) * nr  # prange's index may be unsigned: uint64 + int64 would be float64
+    y1 = min(y0 + nr, h)
+    return y0, y1, (y1 - y0) * w, nr == 1
+
+
 def _ray_step(kinv, dx, dy, step):
     """``K^-1 (dx, dy, 0)`` rounded to the dtype of ``step`` (a 3-buffer): the loops stay in it."""
     step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
@@ -458,8 +472,7 @@ def _d_kernel(
     xs = np.arange(w).astype(np.float64)
     # blocks of rows as one span per neighbour (see _block_span): rows_per_block 1 cuts each span
     # to the pixels whose neighbour is inside the row, as any affinity needs
-    nr_max = max(1, min(rows_per_block, h))
-    n_blocks = (h + nr_max - 1) // nr_max
+    nr_max, n_blocks = _block_count(rows_per_block, h)
     hw = h * w
     DF = depth.reshape(hw)
     NXF = normal[0].reshape(hw)
@@ -469,10 +482,7 @@ def _d_kernel(
     CNF = cn.reshape(hw)
     AF = aff.reshape(aff.shape[0], hw)
     for b_ in prange(n_blocks):
-        b = np.int64(b_)  # prange's index may be unsigned: uint64 + int64 would be float64
-        y0 = b * nr_max
-        y1 = min(y0 + nr_max, h)
-        n = (y1 - y0) * w
+        y0, y1, n, cut = _block(b_, nr_max, h, w)
         rx = np.empty(n, dt)
         ry = np.empty(n, dt)
         rz = np.empty(n, dt)
@@ -518,7 +528,7 @@ def _d_kernel(
                 DENr[x] = a_c
         holes = n_holes > 0
         for k in range(nk):
-            lo, hi, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, nr_max == 1)
+            lo, hi, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
             if hi <= lo:
                 continue  # no pixel of the block has this neighbour: weight 0 in every sum
             dx = dxs[k]
@@ -757,17 +767,13 @@ def _n_kernel(
     xs = np.arange(w).astype(dt)  # column numbers as floats (int64-to-float does not vectorise)
     xs64 = np.arange(w).astype(np.float64)
     # blocks of rows as one span per neighbour (_block_span, as in _d_kernel)
-    nr_max = max(1, min(rows_per_block, h))
-    n_blocks = (h + nr_max - 1) // nr_max
+    nr_max, n_blocks = _block_count(rows_per_block, h)
     hw = h * w
     DF = depth.reshape(hw)
     CDF = cd.reshape(hw)
     AF = aff.reshape(aff.shape[0], hw)
     for b_ in prange(n_blocks):
-        b = np.int64(b_)
-        y0 = b * nr_max
-        y1 = min(y0 + nr_max, h)
-        n = (y1 - y0) * w
+        y0, y1, n, cut = _block(b_, nr_max, h, w)
         # constants in the maps' dtype: a Python float would promote a float32 loop to float64
         cst = np.empty(17, dt)
         cst[0] = 0.0
@@ -819,7 +825,6 @@ def _n_kernel(
                 DSr[x] = d_i * sc  # focal, or 0 without depth
         sums = (s11, s12, s22, t1, t2, szz, sw, total)
         own = (DF[y0 * w : y1 * w], scale, dscale, rx, ry, rz)
-        cut = nr_max == 1
         k = 0
         while k < nk:
             x0, x1, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
@@ -1254,6 +1259,8 @@ if HAVE_NUMBA:
     _fit_one = njit(cache=True, inline="always", error_model="numpy")(_fit_one)
     _fit_pair = njit(cache=True, inline="always", error_model="numpy")(_fit_pair)
     _block_span = njit(cache=True, inline="always", error_model="numpy")(_block_span)
+    _block_count = njit(cache=True, inline="always", error_model="numpy")(_block_count)
+    _block = njit(cache=True, inline="always", error_model="numpy")(_block)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
     _d_sums = njit(cache=True, inline="always", error_model="numpy")(_d_sums)
@@ -1744,10 +1751,15 @@ def downsample_numba(
     return d_t, n_t, cd_t, cn_t, img_t, scale_intrinsics(K, 0.5)
 
 
+def _cpu_float(t: Tensor) -> bool:
+    """Whether ``t`` is a CPU float32 / float64 tensor (what the kernels take without conversion)."""
+    return t.device.type == "cpu" and t.dtype in (torch.float32, torch.float64)
+
+
 def _row_view(t: Tensor) -> np.ndarray | None:
     """A CPU float32 / float64 tensor's memory as ``(rows, W)`` numpy (no copy), or None where it
     is not contiguous or of another dtype (the caller then takes its torch path)."""
-    if t.device.type != "cpu" or t.dtype not in (torch.float32, torch.float64) or not t.is_contiguous() or t.dim() < 2:
+    if not _cpu_float(t) or not t.is_contiguous() or t.dim() < 2:
         return None
     return t.detach().view(-1, t.shape[-1]).numpy()
 
@@ -1762,8 +1774,8 @@ def clean_numba(depth: Tensor, conf: Tensor) -> tuple[Tensor, Tensor] | None:
         ``CONF_EPS``, else at most 1), bit for bit the torch form's; None where not applicable.
     """
     _require_numba()
-    if conf.shape != depth.shape or conf.dtype != depth.dtype:
-        return None
+    if conf.shape != depth.shape or conf.dtype != depth.dtype or not _cpu_float(depth):
+        return None  # before any copy below
     d, c = depth.contiguous(), conf.contiguous()
     src_d, src_c = _row_view(d), _row_view(c)
     if src_d is None or src_c is None:
