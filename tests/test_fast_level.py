@@ -332,3 +332,83 @@ def test_row_blocks_equal_rows_bit_for_bit(size, dtype, monkeypatch):
     for a, b, c in zip(rows, blocks, whole):
         for x, y, z in zip(a, b, c):
             assert torch.equal(x, y) and torch.equal(x, z)
+
+
+@pytest.mark.parametrize("size", [(9, 7), (23, 31), (40, 90)])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_affinity_totals_are_each_pixels_weights_summed_in_table_order(size, dtype):
+    """``fast.affinity_totals`` replaces the sum both steps made per iteration: every neighbour's
+    weight inside the image, added in the neighbour table's order (so bit for bit), 0 outside."""
+    h, w = size
+    image = np.random.default_rng(w).uniform(0, 255, (3, h, w))
+    offsets = LEVEL["offsets"]
+    aff = fast.compact_affinity(image, offsets, 5.0, 50.0, dtype=dtype)
+    wide = fast.widen_affinity(aff)
+    dys, dxs, ch, at_j = fast.neighbour_table(offsets, compact=True)
+    expect = np.zeros((h, w), dtype)
+    for dy, dx, c, j in zip(dys, dxs, ch, at_j):
+        wk = np.zeros((h, w), dtype)
+        y0, y1, x0, x1 = max(0, -dy), min(h, h - dy), max(0, -dx), min(w, w - dx)  # j inside the image
+        if y1 > y0 and x1 > x0:
+            src = wide[c][y0 + dy : y1 + dy, x0 + dx : x1 + dx] if j else wide[c][y0:y1, x0:x1]
+            wk[y0:y1, x0:x1] = src
+        expect += wk
+    for rows in (1, 2, fast.block_rows(w), h):
+        got = fast.affinity_totals(aff, ch, at_j, dys, dxs, rows, (h, w), dtype)
+        assert got.dtype == dtype
+        np.testing.assert_array_equal(got, expect)
+
+
+@pytest.mark.parametrize("size", [(9, 7), (30, 23), (61, 90)])
+@pytest.mark.parametrize("propagation,mean", [("plane", "depth"), ("blend", "inverse")])
+def test_d_step_in_place_holds_rows_back(size, propagation, mean):
+    """The D-kernel writes the maps it reads (no second pair per level): each chunk of row blocks
+    keeps its rows until no block reads them. In place or into other arrays, with any number of
+    chunks and rows per block (a width below the largest offset wraps a span across two rows),
+    the step is the same Jacobi step, bit for bit."""
+    h, w = size
+    rng = np.random.default_rng(h + w)
+    image, K, d, n, cd, cn = _realish(4)
+    d, n, cd, cn, image = (x[:h, :w] for x in (d, n, cd, cn, image))
+    d = (d * (rng.random((h, w)) > 0.2)).astype(np.float32)  # holes: the fallback pass reads too
+    cd, cn = (np.where(d > 0, x, 0).astype(np.float32) for x in (cd, cn))
+    n = np.ascontiguousarray(n.transpose(2, 0, 1), np.float32)
+    offsets = LEVEL["offsets"]
+    aff = fast.compact_affinity(np.ascontiguousarray(image.transpose(2, 0, 1)), offsets, 5.0, 50.0)
+    dys, dxs, ch, at_j = fast.neighbour_table(offsets, compact=True)
+    kinv = np.linalg.inv(K)
+    from idnrefine.solver.steps import MAX_DEPTH_RATIO, PLANE_EPS
+
+    def step(rows, chunks, in_place):
+        tot = fast.affinity_totals(aff, ch, at_j, dys, dxs, rows, (h, w), np.float32)
+        dd, cc = d.copy(), cd.copy()
+        od, oc = (dd, cc) if in_place else (np.full_like(d, np.nan), np.full_like(cd, np.nan))
+        fast._d_nb(dd, n, cc, cn, dd, cc, aff, ch, at_j, tot, dys, dxs, kinv, 1.0, 0.9, PLANE_EPS,
+                   MAX_DEPTH_RATIO, 1e-6, 0.5 if propagation == "blend" else 0.0, mean == "inverse", od, oc, rows, chunks)
+        return od, oc
+
+    ref = step(1, 1, False)
+    for rows in (1, 2, fast.block_rows(w)):
+        for chunks in (1, 2, 3, 7, 1000):
+            for in_place in (False, True):
+                od, oc = step(rows, chunks, in_place)
+                assert np.array_equal(od, ref[0]) and np.array_equal(oc, ref[1]), (rows, chunks, in_place)
+
+
+def test_numba_kernels_take_rays_with_unit_z():
+    """The neighbour loops take every ray's z as 1 (``fast.unit_rz``): a K whose last row is not
+    (0, 0, 1) goes to torch under ``auto`` and is refused, in words, by the numba backend."""
+    image, K, d, n, conf, _ = _noisy_planes(24)
+    t = lambda x: torch.as_tensor(x, dtype=torch.float32)  # noqa: E731
+    dt, it, ct = t(d)[None, None], t(image).permute(2, 0, 1)[None], t(conf)[None, None]
+    ks = t(K)[None]
+    assert fast.pinhole(ks) and resolve_backend("auto", dt, K=ks) == "numba"
+    odd = ks.clone()
+    odd[0, 2, 0] = 1e-3  # a projective K no camera model writes
+    assert not fast.pinhole(odd) and resolve_backend("auto", dt, K=odd) == "torch"
+    assert not fast.pinhole(torch.zeros(1, 3, 3))  # singular: not ours to word
+    with pytest.raises(ValueError, match=r"last row is \(0, 0, 1\)"):
+        solve(dt, None, it, odd, ct, backend="numba", iterations=1)
+    out = solve(dt, None, it, odd, ct, iterations=1)  # auto: the torch reference
+    ref = solve(dt, None, it, odd, ct, iterations=1, backend="torch")
+    assert torch.equal(out.depth, ref.depth)

@@ -341,6 +341,32 @@ def _block(b_, nr, h, w):
     return y0, y1, (y1 - y0) * w, nr == 1
 
 
+def _totals_kernel(aff, ach, aat, dys, dxs, rows_per_block, out):
+    """``out`` ``(H, W)``: per pixel the sum of its neighbours' affinity weights ``sum_k a_k``, over
+    the spans and in the order the D- and N-steps visit them (blocks of ``rows_per_block`` rows,
+    :func:`_block_span`; the neighbour table's order), so bit for bit the total each step summed
+    per iteration. It depends on the affinity only: made once per level, it is one read-modify-write
+    stream fewer in both steps' neighbour loops (~0.94x each at 2048x2048)."""
+    h, w = out.shape
+    nk = dys.shape[0]
+    nr_max, n_blocks = _block_count(rows_per_block, h)
+    hw = h * w
+    AF = aff.reshape(aff.shape[0], hw)
+    OF = out.reshape(hw)
+    for b_ in prange(n_blocks):
+        y0, y1, n, cut = _block(b_, nr_max, h, w)
+        TO = OF[y0 * w : y1 * w]
+        TO[:] = 0.0
+        for k in range(nk):
+            lo, hi, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
+            if hi <= lo:
+                continue
+            A = AF[ach[k], ga + lo : ga + hi]
+            T = TO[lo:hi]
+            for i in range(hi - lo):
+                T[i] += _weight(A[i])
+
+
 def _ray_step(kinv, dx, dy, step):
     """``K^-1 (dx, dy, 0)`` rounded to the dtype of ``step`` (a 3-buffer): the loops stay in it."""
     step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
@@ -376,13 +402,13 @@ def _d_sums(rows, cst, blend, inverse):
     four inlined copies keeps only its own arithmetic (LLVM neither unswitches nor folds these
     loop-invariant tests itself: the plane propagation ran the blend's arithmetic with a zero
     factor). The blend is the reference's formula (``steps.d_step``) as written there."""
-    A, DJ, NX, NY, NZ, CD, CN, RX, RY, RZ, LIM, NUM, DEN, VO, TO = rows
+    A, DJ, NX, NY, NZ, CD, CN, RX, RY, LIM, NUM, DEN, VO = rows
     sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full = cst
     for i in range(DJ.shape[0]):
         a = _weight(A[i])
         d_j = DJ[i]
         pnum, pd, ok = _plane_test(
-            NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
+            NX[i], NY[i], NZ[i], RX[i], RY[i], one, sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
         )
         c_nj = CN[i]
         ca = CD[i] * a
@@ -407,7 +433,6 @@ def _d_sums(rows, cst, blend, inverse):
         NUM[i] += wv * val
         DEN[i] += wv
         VO[i] += ca if wv > zero else zero
-        TO[i] += a
 
 
 def _d_kernel(
@@ -420,6 +445,7 @@ def _d_kernel(
     aff,
     ach,
     aat,
+    tot,
     dys,
     dxs,
     kinv,
@@ -433,8 +459,12 @@ def _d_kernel(
     out_d,
     out_cd,
     rows_per_block,
+    chunks,
 ):
-    """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``.
+    """One Jacobi D-step + ``_evolve`` of conf_d; reads the current maps, writes ``out_d``, ``out_cd``,
+    which may be ``depth`` and ``cd`` themselves (rows are held back until no block reads them).
+    ``tot``: each pixel's weight total (:func:`affinity_totals`); rays' z is 1 (:func:`unit_rz`);
+    ``chunks``: how many runs of consecutive blocks go in parallel (:func:`d_chunks`).
 
     ``blend`` > 0: ``propagation="blend"`` with that full-slope confidence (``steps.d_step``), 0: the
     paper's plane propagation. ``inverse``: ``mean="inverse"``, the weighted mean of inverse depths.
@@ -481,148 +511,204 @@ def _d_kernel(
     CDF = cd.reshape(hw)
     CNF = cn.reshape(hw)
     AF = aff.reshape(aff.shape[0], hw)
-    for b_ in prange(n_blocks):
-        y0, y1, n, cut = _block(b_, nr_max, h, w)
-        rx = np.empty(n, dt)
-        ry = np.empty(n, dt)
-        rz = np.empty(n, dt)
-        lim = np.empty(n, dt)
-        num = np.empty(n, dt)
-        den = np.empty(n, dt)
-        vouch = np.zeros(n, dt)
-        total = np.zeros(n, dt)
-        fb_num = np.zeros(n, dt)
-        fb_den = np.zeros(n, dt)
-        fb_vouch = np.zeros(n, dt)
-        step = np.empty(3, dt)
-        n_holes = 0
-        for y in range(y0, y1):
-            o = (y - y0) * w
-            DR = depth[y]
-            ADR = ad[y]
-            ACR = ac[y]
-            c0 = kinv[0, 1] * y + kinv[0, 2]
-            c1 = kinv[1, 1] * y + kinv[1, 2]
-            c2 = kinv[2, 1] * y + kinv[2, 2]
-            RXr = rx[o : o + w]
-            RYr = ry[o : o + w]
-            RZr = rz[o : o + w]
-            LIMr = lim[o : o + w]
-            NUMr = num[o : o + w]
-            DENr = den[o : o + w]
-            # row slices and float columns (an int-to-float per lane does not vectorise): this loop
-            # vectorises; the same float64 arithmetic as per pixel
-            for x in range(w):
-                n_holes += 1 if DR[x] <= 0.0 else 0
-                fx = xs[x]
-                qx = kinv[0, 0] * fx + c0
-                qy = kinv[1, 0] * fx + c1
-                qz = kinv[2, 0] * fx + c2
-                RXr[x] = qx
-                RYr[x] = qy
-                RZr[x] = qz
-                LIMr[x] = -plane_eps * math.sqrt(max(qx * qx + qy * qy + qz * qz, 1e-20))
-                a_c = alpha * np.float64(ACR[x])
-                a_d = np.float64(ADR[x])
-                NUMr[x] = a_c * ((1.0 / (a_d if a_d > 0.0 else 1.0) if a_d > 0.0 else 0.0) if inverse else a_d)
-                DENr[x] = a_c
-        holes = n_holes > 0
-        for k in range(nk):
-            lo, hi, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
-            if hi <= lo:
-                continue  # no pixel of the block has this neighbour: weight 0 in every sum
-            dx = dxs[k]
-            # ray of j as r_i + K^-1 (dx, dy, 0), like the reference
-            sx, sy, sz = _ray_step(kinv, dx, dys[k], step)
-            # 0-based 1-D slices: numba's negative-index wrap-around test on a signed index is a
-            # branch per load that kept LLVM from vectorising (4.7x, measured)
-            A = AF[ach[k], ga + lo : ga + hi]  # weights: _weight(A[i]) (bfloat16 or float)
-            DJ = DF[g + lo : g + hi]
-            NX = NXF[g + lo : g + hi]
-            NY = NYF[g + lo : g + hi]
-            NZ = NZF[g + lo : g + hi]
-            CD = CDF[g + lo : g + hi]
-            CN = CNF[g + lo : g + hi]
-            RX = rx[lo:hi]
-            RY = ry[lo:hi]
-            RZ = rz[lo:hi]
-            LIM = lim[lo:hi]
-            NUM = num[lo:hi]
-            DEN = den[lo:hi]
-            VO = vouch[lo:hi]
-            FN = fb_num[lo:hi]
-            FD = fb_den[lo:hi]
-            FV = fb_vouch[lo:hi]
-            TO = total[lo:hi]
-            rows = (A, DJ, NX, NY, NZ, CD, CN, RX, RY, RZ, LIM, NUM, DEN, VO, TO)
-            cs = (sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full)
-            # the loop specialised per mode (_d_sums): D-step 0.83x for the plane propagation
-            if blended:
-                if inverse:
-                    _d_sums(rows, cs, True, True)
-                else:
-                    _d_sums(rows, cs, True, False)
-            elif inverse:
-                _d_sums(rows, cs, False, True)
-            else:
-                _d_sums(rows, cs, False, False)
-            if holes:
-                # the fallback of a pixel without depth that no plane reached: the mean depth of
-                # the neighbours that have one. Only blocks with such a pixel need it (few, after
-                # the first iterations), so it is a second pass rather than 3 more sums in the first
-                for i in range(hi - lo):
-                    a = _weight(A[i])
-                    d_j = DJ[i]
-                    ok = _plane_test(
-                        NX[i], NY[i], NZ[i], RX[i], RY[i], RZ[i], sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
-                    )[2]
-                    has_j = d_j > zero
-                    c_nj = CN[i]
-                    cw = CD[i] * a if blended else CD[i] * c_nj * a  # as in _d_sums
-                    fb = cw if (has_j & (ok ^ True)) else zero
+    TF = tot.reshape(hw)  # the weights' sum per pixel (_totals_kernel)
+    # In place: out_d / out_cd may be depth / cd themselves (the level keeps no second pair of
+    # maps, 2 maps fewer). Each of ``nch`` chunks of consecutive blocks runs its blocks in order and
+    # keeps their results in a ring of L rows until no later block of the chunk reads those rows
+    # (``reach`` rows past a block: the largest |dy|, one more for a span wrapping across a row
+    # end); a chunk's first and last ``reach`` rows, which the chunks beside it read, are written
+    # after every chunk is done. So every block reads the maps as they were: a Jacobi step, as before.
+    reach = 0
+    for k in range(nk):
+        reach = max(reach, abs(dys[k]) + (abs(dxs[k]) + w - 1) // w)
+    L = reach + nr_max
+    nch = max(1, min(n_blocks, chunks))
+    front_d = np.empty((nch, reach, w), dt)
+    front_c = np.empty((nch, reach, w), dt)
+    ring_d = np.empty((nch, L, w), dt)
+    ring_c = np.empty((nch, L, w), dt)
+    for t_ in prange(nch):
+        t = np.int64(t_)  # prange's index may be unsigned (see _block)
+        b_lo = t * n_blocks // nch
+        b_hi = (t + 1) * n_blocks // nch
+        Y0 = b_lo * nr_max
+        Y1 = min(b_hi * nr_max, h)
+        wb = Y0 + reach  # the next row to write back from the ring
+        for b_ in range(b_lo, b_hi):
+            y0, y1, n, cut = _block(b_, nr_max, h, w)
+            # rows no block from this one on reads (nor the next chunk: below Y1 - reach)
+            while wb < min(y0 - reach, Y1 - reach):
+                out_d[wb] = ring_d[t, wb % L]
+                out_cd[wb] = ring_c[t, wb % L]
+                wb += 1
+            rx = np.empty(n, dt)
+            ry = np.empty(n, dt)
+            lim = np.empty(n, dt)
+            num = np.empty(n, dt)
+            den = np.empty(n, dt)
+            vouch = np.zeros(n, dt)
+            fb_num = np.zeros(n, dt)
+            fb_den = np.zeros(n, dt)
+            fb_vouch = np.zeros(n, dt)
+            step = np.empty(3, dt)
+            n_holes = 0
+            for y in range(y0, y1):
+                o = (y - y0) * w
+                DR = depth[y]
+                ADR = ad[y]
+                ACR = ac[y]
+                c0 = kinv[0, 1] * y + kinv[0, 2]
+                c1 = kinv[1, 1] * y + kinv[1, 2]
+                c2 = kinv[2, 1] * y + kinv[2, 2]
+                RXr = rx[o : o + w]
+                RYr = ry[o : o + w]
+                LIMr = lim[o : o + w]
+                NUMr = num[o : o + w]
+                DENr = den[o : o + w]
+                # row slices and float columns (an int-to-float per lane does not vectorise): this loop
+                # vectorises; the same float64 arithmetic as per pixel
+                for x in range(w):
+                    n_holes += 1 if DR[x] <= 0.0 else 0
+                    fx = xs[x]
+                    qx = kinv[0, 0] * fx + c0
+                    qy = kinv[1, 0] * fx + c1
+                    qz = kinv[2, 0] * fx + c2
+                    RXr[x] = qx
+                    RYr[x] = qy
+                    LIMr[x] = -plane_eps * math.sqrt(max(qx * qx + qy * qy + qz * qz, 1e-20))
+                    a_c = alpha * np.float64(ACR[x])
+                    a_d = np.float64(ADR[x])
+                    NUMr[x] = a_c * ((1.0 / (a_d if a_d > 0.0 else 1.0) if a_d > 0.0 else 0.0) if inverse else a_d)
+                    DENr[x] = a_c
+            holes = n_holes > 0
+            for k in range(nk):
+                lo, hi, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
+                if hi <= lo:
+                    continue  # no pixel of the block has this neighbour: weight 0 in every sum
+                dx = dxs[k]
+                # ray of j as r_i + K^-1 (dx, dy, 0), like the reference
+                sx, sy, sz = _ray_step(kinv, dx, dys[k], step)
+                # 0-based 1-D slices: numba's negative-index wrap-around test on a signed index is a
+                # branch per load that kept LLVM from vectorising (4.7x, measured)
+                A = AF[ach[k], ga + lo : ga + hi]  # weights: _weight(A[i]) (bfloat16 or float)
+                DJ = DF[g + lo : g + hi]
+                NX = NXF[g + lo : g + hi]
+                NY = NYF[g + lo : g + hi]
+                NZ = NZF[g + lo : g + hi]
+                CD = CDF[g + lo : g + hi]
+                CN = CNF[g + lo : g + hi]
+                RX = rx[lo:hi]
+                RY = ry[lo:hi]
+                LIM = lim[lo:hi]
+                NUM = num[lo:hi]
+                DEN = den[lo:hi]
+                VO = vouch[lo:hi]
+                FN = fb_num[lo:hi]
+                FD = fb_den[lo:hi]
+                FV = fb_vouch[lo:hi]
+                rows = (A, DJ, NX, NY, NZ, CD, CN, RX, RY, LIM, NUM, DEN, VO)
+                cs = (sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full)
+                # the loop specialised per mode (_d_sums): D-step 0.83x for the plane propagation
+                if blended:
                     if inverse:
-                        d_v = one / (d_j if has_j else one)
+                        _d_sums(rows, cs, True, True)
                     else:
-                        d_v = d_j
-                    FN[i] += fb * d_v
-                    FD[i] += fb
-                    FV[i] += CD[i] * a if fb > zero else zero
-        # epilogue without branches (selects; a discarded division by 0 is harmless under
-        # error_model="numpy"), so that it vectorises too; in the maps' dtype (8 lanes, not 4)
-        for y in range(y0, y1):
-            o = (y - y0) * w
-            DR = depth[y]
-            CDR = cd[y]
-            NUMr = num[o : o + w]
-            DENr = den[o : o + w]
-            FNr = fb_num[o : o + w]
-            FDr = fb_den[o : o + w]
-            FVr = fb_vouch[o : o + w]
-            VOr = vouch[o : o + w]
-            TOr = total[o : o + w]
-            OD = out_d[y]
-            OCD = out_cd[y]
-            for x in range(w):
-                d_i = DR[x]
-                nm = NUMr[x]
-                dn = DENr[x]
-                fn = FNr[x]
-                fd = FDr[x]
-                if inverse:  # weights over weighted inverse depths
-                    nm, dn, fn, fd = dn, nm, fd, fn
-                tt = TOr[x]
-                has = (dn > zero) & (nm > zero) if inverse else dn > zero
-                use_fb = (has ^ True) & (d_i <= zero) & (fd > zero)
-                new = nm / (dn if has else one) if has else d_i
-                new = fn / (fd if use_fb else one) if use_fb else new
-                v = tenth * FVr[x] if use_fb else VOr[x]
-                sup = v / (tt if tt > zero else one) if tt > zero else zero
-                sup = dec * min(max(sup, zero), one)
-                c_i = CDR[x]
-                kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
-                OD[x] = new
-                # has_depth is "depth > 0" of the stored map
-                OCD[x] = kept if new > zero else zero
+                        _d_sums(rows, cs, True, False)
+                elif inverse:
+                    _d_sums(rows, cs, False, True)
+                else:
+                    _d_sums(rows, cs, False, False)
+                if holes:
+                    # the fallback of a pixel without depth that no plane reached: the mean depth of
+                    # the neighbours that have one. Only blocks with such a pixel need it (few, after
+                    # the first iterations), so it is a second pass rather than 3 more sums in the first
+                    for i in range(hi - lo):
+                        a = _weight(A[i])
+                        d_j = DJ[i]
+                        ok = _plane_test(
+                            NX[i],
+                            NY[i],
+                            NZ[i],
+                            RX[i],
+                            RY[i],
+                            one,
+                            sx,
+                            sy,
+                            sz,
+                            LIM[i],
+                            d_j,
+                            r_min,
+                            r_max,
+                            minus_one,
+                            zero,
+                        )[2]
+                        has_j = d_j > zero
+                        c_nj = CN[i]
+                        cw = CD[i] * a if blended else CD[i] * c_nj * a  # as in _d_sums
+                        fb = cw if (has_j & (ok ^ True)) else zero
+                        if inverse:
+                            d_v = one / (d_j if has_j else one)
+                        else:
+                            d_v = d_j
+                        FN[i] += fb * d_v
+                        FD[i] += fb
+                        FV[i] += CD[i] * a if fb > zero else zero
+            # epilogue without branches (selects; a discarded division by 0 is harmless under
+            # error_model="numpy"), so that it vectorises too; in the maps' dtype (8 lanes, not 4)
+            for y in range(y0, y1):
+                o = (y - y0) * w
+                DR = depth[y]
+                CDR = cd[y]
+                NUMr = num[o : o + w]
+                DENr = den[o : o + w]
+                FNr = fb_num[o : o + w]
+                FDr = fb_den[o : o + w]
+                FVr = fb_vouch[o : o + w]
+                VOr = vouch[o : o + w]
+                TOr = TF[y * w : y * w + w]
+                # the block's rows wait in the chunk's buffers until no block reads them any more
+                if y < Y0 + reach:
+                    OD = front_d[t, y - Y0]
+                    OCD = front_c[t, y - Y0]
+                else:
+                    OD = ring_d[t, y % L]
+                    OCD = ring_c[t, y % L]
+                for x in range(w):
+                    d_i = DR[x]
+                    nm = NUMr[x]
+                    dn = DENr[x]
+                    fn = FNr[x]
+                    fd = FDr[x]
+                    if inverse:  # weights over weighted inverse depths
+                        nm, dn, fn, fd = dn, nm, fd, fn
+                    tt = TOr[x]
+                    has = (dn > zero) & (nm > zero) if inverse else dn > zero
+                    use_fb = (has ^ True) & (d_i <= zero) & (fd > zero)
+                    new = nm / (dn if has else one) if has else d_i
+                    new = fn / (fd if use_fb else one) if use_fb else new
+                    v = tenth * FVr[x] if use_fb else VOr[x]
+                    sup = v / (tt if tt > zero else one) if tt > zero else zero
+                    sup = dec * min(max(sup, zero), one)
+                    c_i = CDR[x]
+                    kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
+                    OD[x] = new
+                    # has_depth is "depth > 0" of the stored map
+                    OCD[x] = kept if new > zero else zero
+
+        while wb < Y1 - reach:
+            out_d[wb] = ring_d[t, wb % L]
+            out_cd[wb] = ring_c[t, wb % L]
+            wb += 1
+    for t_ in prange(nch):  # the chunks' boundary rows, now that no block reads them
+        t = np.int64(t_)
+        Y0 = (t * n_blocks // nch) * nr_max
+        Y1 = min(((t + 1) * n_blocks // nch) * nr_max, h)
+        for y in range(Y0, min(Y0 + reach, Y1)):
+            out_d[y] = front_d[t, y - Y0]
+            out_cd[y] = front_c[t, y - Y0]
+        for y in range(max(Y0 + reach, Y1 - reach), Y1):
+            out_d[y] = ring_d[t, y % L]
+            out_cd[y] = ring_c[t, y % L]
 
 
 def _fit_terms(a, d_j, c_j, d_i, sc, g, rx, ry, rz, sx, sy, sz):
@@ -642,8 +728,8 @@ def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
     if x1 <= x0:
         return
     c, ga, g, sx, sy, sz = nb
-    DIr, SCr, DSr, RXr, RYr, RZr = own
-    s11, s12, s22, t1, t2, szz, sw, total = sums
+    DIr, SCr, DSr, RXr, RYr, rz1 = own
+    s11, s12, s22, t1, t2, szz, sw = sums
     A = aff[c, ga + x0 : ga + x1]  # weights: _weight(A[i]) (bfloat16 or float)
     DJ = depth[g + x0 : g + x1]
     CD = cd[g + x0 : g + x1]
@@ -652,7 +738,6 @@ def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
     DS = DSr[x0:x1]
     RX = RXr[x0:x1]
     RY = RYr[x0:x1]
-    RZ = RZr[x0:x1]
     S11 = s11[x0:x1]
     S12 = s12[x0:x1]
     S22 = s22[x0:x1]
@@ -660,10 +745,9 @@ def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
     T2 = t2[x0:x1]
     SZZ = szz[x0:x1]
     SW = sw[x0:x1]
-    TO = total[x0:x1]
     for i in range(x1 - x0):
         a = _weight(A[i])
-        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], DI[i], SC[i], DS[i], RX[i], RY[i], RZ[i], sx, sy, sz)
+        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], DI[i], SC[i], DS[i], RX[i], RY[i], rz1, sx, sy, sz)
         S11[i] += wk * dp * dp
         S12[i] += wk * dp * dq
         S22[i] += wk * dq * dq
@@ -671,15 +755,14 @@ def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
         T2[i] += wk * dq * dz
         SZZ[i] += wk * dz * dz
         SW[i] += wk
-        TO[i] += a
 
 
 def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
     """:func:`_fit_one` for two neighbours in one pass (the first's terms added first, as two passes)."""
     c, ga, g, sx, sy, sz = nb
     c2, ga2, g2, tx, ty, tz = nb2
-    DIr, SCr, DSr, RXr, RYr, RZr = own
-    s11, s12, s22, t1, t2, szz, sw, total = sums
+    DIr, SCr, DSr, RXr, RYr, rz1 = own
+    s11, s12, s22, t1, t2, szz, sw = sums
     A = aff[c, ga + x0 : ga + x1]
     DJ = depth[g + x0 : g + x1]
     CD = cd[g + x0 : g + x1]
@@ -691,7 +774,6 @@ def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
     DS = DSr[x0:x1]
     RX = RXr[x0:x1]
     RY = RYr[x0:x1]
-    RZ = RZr[x0:x1]
     S11 = s11[x0:x1]
     S12 = s12[x0:x1]
     S22 = s22[x0:x1]
@@ -699,18 +781,16 @@ def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
     T2 = t2[x0:x1]
     SZZ = szz[x0:x1]
     SW = sw[x0:x1]
-    TO = total[x0:x1]
     for i in range(x1 - x0):
         di = DI[i]
         sci = SC[i]
         gi = DS[i]
         rxi = RX[i]
         ryi = RY[i]
-        rzi = RZ[i]
         a = _weight(A[i])
-        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], di, sci, gi, rxi, ryi, rzi, sx, sy, sz)
+        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], di, sci, gi, rxi, ryi, rz1, sx, sy, sz)
         a2 = _weight(A2[i])
-        wk2, dp2, dq2, dz2 = _fit_terms(a2, DJ2[i], CD2[i], di, sci, gi, rxi, ryi, rzi, tx, ty, tz)
+        wk2, dp2, dq2, dz2 = _fit_terms(a2, DJ2[i], CD2[i], di, sci, gi, rxi, ryi, rz1, tx, ty, tz)
         S11[i] = (S11[i] + wk * dp * dp) + wk2 * dp2 * dp2
         S12[i] = (S12[i] + wk * dp * dq) + wk2 * dp2 * dq2
         S22[i] = (S22[i] + wk * dq * dq) + wk2 * dq2 * dq2
@@ -718,7 +798,6 @@ def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
         T2[i] = (T2[i] + wk * dq * dz) + wk2 * dq2 * dz2
         SZZ[i] = (SZZ[i] + wk * dz * dz) + wk2 * dz2 * dz2
         SW[i] = (SW[i] + wk) + wk2
-        TO[i] = (TO[i] + a) + a2
 
 
 def _slopes_t(nx, ny, nz, limit, tiny, one):
@@ -739,6 +818,7 @@ def _n_kernel(
     aff,
     ach,
     aat,
+    tot,
     dys,
     dxs,
     kinv,
@@ -755,7 +835,8 @@ def _n_kernel(
     """One N-step + ``_evolve`` of conf_n on the new depth; ``normal`` and ``cn`` in place.
 
     ``fit=True`` is ``geometry.normals_from_depth`` instead (no data term, the pixel's own weight
-    ignored, ``normal`` holding the fallback): ``cn`` becomes the fit's support.
+    ignored, ``normal`` holding the fallback): ``cn`` becomes the fit's support. ``tot``, rays' z:
+    as :func:`_d_kernel`.
 
     Loop structure as :func:`_d_kernel` (blocks of rows, one span per neighbour): the weighted
     moment sums of the plane fit in the block's buffers (maps' dtype), the 2x2 solve per pixel and
@@ -772,6 +853,7 @@ def _n_kernel(
     DF = depth.reshape(hw)
     CDF = cd.reshape(hw)
     AF = aff.reshape(aff.shape[0], hw)
+    TF = tot.reshape(hw)  # the weights' sum per pixel (_totals_kernel)
     for b_ in prange(n_blocks):
         y0, y1, n, cut = _block(b_, nr_max, h, w)
         # constants in the maps' dtype: a Python float would promote a float32 loop to float64
@@ -791,7 +873,6 @@ def _n_kernel(
         rel, fsp, ceps, inf = cst[7], cst[8], cst[9], cst[10]
         rx = np.empty(n, dt)
         ry = np.empty(n, dt)
-        rz = np.empty(n, dt)
         scale = np.empty(n, dt)
         dscale = np.empty(n, dt)
         s11 = np.zeros(n, dt)
@@ -801,17 +882,14 @@ def _n_kernel(
         t2 = np.zeros(n, dt)
         szz = np.zeros(n, dt)
         sw = np.zeros(n, dt)
-        total = np.zeros(n, dt)
         step = np.empty(3, dt)
         for y in range(y0, y1):
             o = (y - y0) * w
             DR = depth[y]
             q0 = kinv[0, 1] * y + kinv[0, 2]
             q1 = kinv[1, 1] * y + kinv[1, 2]
-            q2 = kinv[2, 1] * y + kinv[2, 2]
             RXr = rx[o : o + w]
             RYr = ry[o : o + w]
-            RZr = rz[o : o + w]
             SCr = scale[o : o + w]
             DSr = dscale[o : o + w]
             for x in range(w):  # float columns: an int-to-float per lane does not vectorise
@@ -819,12 +897,11 @@ def _n_kernel(
                 fx = xs64[x]
                 RXr[x] = kinv[0, 0] * fx + q0
                 RYr[x] = kinv[1, 0] * fx + q1
-                RZr[x] = kinv[2, 0] * fx + q2
                 sc = focal / (d_i if d_i > 0.0 else 1.0)
                 SCr[x] = sc
                 DSr[x] = d_i * sc  # focal, or 0 without depth
-        sums = (s11, s12, s22, t1, t2, szz, sw, total)
-        own = (DF[y0 * w : y1 * w], scale, dscale, rx, ry, rz)
+        sums = (s11, s12, s22, t1, t2, szz, sw)
+        own = (DF[y0 * w : y1 * w], scale, dscale, rx, ry, one)  # rays' z: 1 (unit_rz)
         k = 0
         while k < nk:
             x0, x1, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
@@ -880,7 +957,7 @@ def _n_kernel(
             T2r = t2[o : o + w]
             SZZr = szz[o : o + w]
             SWr = sw[o : o + w]
-            TOr = total[o : o + w]
+            TOr = TF[y * w : y * w + w]
             # the 2x2 solve in the maps' dtype: in float64 it was half of the N-step's time at 4 MP
             # (4-wide divisions and a square root per pixel); the float32 torch reference solves in
             # float32 too. Constants in that dtype (a Python float would promote the loop)
@@ -1270,6 +1347,7 @@ if HAVE_NUMBA:
     _upsample_nb = jit_kernel(_upsample_kernel)
     _downsample_nb = jit_kernel(_downsample_kernel)
     _clean_nb = jit_kernel(_clean_kernel)
+    _totals_nb = jit_kernel(_totals_kernel)
 
 
 # ------------------------------------------------------------------------------- host side
@@ -1279,6 +1357,39 @@ if HAVE_NUMBA:
 #: against one row a span, 0.78-0.82x at 640x480 (12 rows), 0.92-0.96x at 2048x2048 (4 rows);
 #: 16384 (8 rows) no better there (0.96-0.97x)
 BLOCK_PIXELS = 8192
+
+
+def unit_rz(kinv: np.ndarray) -> bool:
+    """Whether ``K^-1``'s last row is exactly ``(0, 0, 1)`` (that of any camera matrix ``K`` whose last
+    row is), so that every pixel's ray has z = 1: the D- and N-steps' neighbour loops take it as a
+    constant instead of a stream of loads (one of ~15: the D-step 0.89-0.93x at 2048x2048), which
+    is bit for bit what they computed with it (1.0 * n_z and 1.0 + s_z are exact)."""
+    return bool(kinv[2, 0] == 0.0 and kinv[2, 1] == 0.0 and kinv[2, 2] == 1.0)
+
+
+def pinhole(K: Tensor) -> bool:
+    """Whether every ``K`` of a batch ``(B, 3, 3)`` gives rays with z = 1 (:func:`unit_rz`), as the
+    numba kernels need; a singular ``K`` is not (the torch path reports it)."""
+    try:
+        kinv = torch.linalg.inv(K.detach().to("cpu", torch.float64)).numpy()
+    except Exception:  # singular or malformed: not ours to word
+        return False
+    return all(unit_rz(k) for k in kinv.reshape(-1, 3, 3))
+
+
+def _require_unit_rz(kinv: np.ndarray) -> None:
+    if not unit_rz(kinv):
+        raise ValueError(
+            f"the numba kernels take a camera matrix whose last row is (0, 0, 1); K^-1's is {kinv[2].tolist()} "
+            "(backend='torch' solves any K)"
+        )
+
+
+def d_chunks() -> int:
+    """Chunks of consecutive row blocks the D-kernel runs in parallel, each in order (its rows held
+    back in a ring): 4 per numba thread, so that a work-stealing threading layer (TBB) can hand a
+    busy thread's chunks to another; each chunk holds its first and last ``reach`` rows to the end."""
+    return 4 * (numba.get_num_threads() if HAVE_NUMBA else 1)
 
 
 def block_rows(w: int) -> int:
@@ -1365,6 +1476,26 @@ class CompactAffinity(NamedTuple):
 
     maps: list
     offsets: tuple
+    #: per batch item the ``(H, W)`` sums of each pixel's weights (:func:`affinity_totals`), or None
+    totals: list | None = None
+
+
+def affinity_totals(
+    aff: np.ndarray,
+    ch: np.ndarray,
+    at_j: np.ndarray,
+    dys: np.ndarray,
+    dxs: np.ndarray,
+    rows: int,
+    shape: tuple[int, int],
+    dtype,
+) -> np.ndarray:
+    """Each pixel's sum of neighbour weights for the D- and N-kernels (:func:`_totals_kernel`):
+    ``aff`` as they take it, ``rows`` their rows per block; ``(H, W)`` in ``dtype``."""
+    out = np.empty(shape, dtype)
+    with _LAUNCH:
+        _totals_nb(aff, ch, at_j, dys, dxs, rows, out)
+    return out
 
 
 def _np_dtype(t: Tensor):
@@ -1412,10 +1543,12 @@ def normals_from_depth_numba(
     kinv_t = torch.linalg.inv(K.double())
     focal = torch.sqrt(K[:, 0, 0] * K[:, 1, 1])
     dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
-    maps, outs = [], []
+    maps, totals, outs = [], [], []
     for i in range(depth.shape[0]):
         d = _item(depth[:, 0], i, np_dtype)
         aff = compact_affinity(_item(image, i, np_dtype), offsets, sigma_spatial, sigma_color, dtype=np_dtype)
+        rows = block_rows(d.shape[1])
+        tot = affinity_totals(aff, ch, at_j, dys, dxs, rows, d.shape, np_dtype)
         wt = _item(weight[:, 0], i, np_dtype)
         if np.any(wt[d <= 0]):  # a weight where there is no depth (solve's inputs never have one)
             wt = np.where(d > 0, wt, 0).astype(np_dtype)
@@ -1423,6 +1556,7 @@ def normals_from_depth_numba(
         n[2] = -1.0  # the fallback where the fit is singular
         sup = np.zeros_like(d)
         kinv = kinv_t[i].detach().cpu().numpy()
+        _require_unit_rz(kinv)
         with _LAUNCH:
             _n_nb(
                 d,
@@ -1434,6 +1568,7 @@ def normals_from_depth_numba(
                 aff,
                 ch,
                 at_j,
+                tot,
                 dys,
                 dxs,
                 kinv,
@@ -1445,12 +1580,13 @@ def normals_from_depth_numba(
                 FIT_SPREAD,
                 CONF_EPS,
                 True,
-                block_rows(d.shape[1]),
+                rows,
             )
         maps.append(aff)
+        totals.append(tot)
         outs.append((n, sup))
     normal, support = _stack(outs, depth.device)
-    return normal, support, CompactAffinity(maps, tuple(int(o) for o in offsets))
+    return normal, support, CompactAffinity(maps, tuple(int(o) for o in offsets), totals)
 
 
 def solve_level_numba(
@@ -1519,13 +1655,16 @@ def solve_level_numba(
             aff = compact_affinity(arr(image), offsets, sigma_spatial, sigma_color, dtype=np_dtype)
             dys, dxs, ch, at_j = neighbour_table(offsets, compact=True)
         kinv = kinv_t[i].detach().cpu().numpy()
+        _require_unit_rz(kinv)
         f = float(focal[i])
         # rows per span: a full affinity given by a caller may weigh neighbours outside the image
         rows = block_rows(d.shape[1]) if isinstance(affinity, CompactAffinity) or affinity is None else 1
+        if isinstance(affinity, CompactAffinity) and affinity.totals is not None and affinity.maps[i] is aff:
+            tot = affinity.totals[i]  # the fit's, from these very weights
+        else:
+            tot = affinity_totals(aff, ch, at_j, dys, dxs, rows, d.shape, np_dtype)
         if anchor == "initial":
             d0, cd0, n0, cn0 = arr(depth[:, 0]), arr(conf_d[:, 0]), arr(normal), arr(conf_n[:, 0])
-        d_next = np.empty_like(d)
-        cd_next = np.empty_like(cd)
         for _ in range(iterations):
             ad, ac = (d, cd) if anchor == "current" else (d0, cd0)
             with _LAUNCH:
@@ -1539,6 +1678,7 @@ def solve_level_numba(
                     aff,
                     ch,
                     at_j,
+                    tot,
                     dys,
                     dxs,
                     kinv,
@@ -1549,12 +1689,11 @@ def solve_level_numba(
                     CONF_EPS,
                     full_slope if propagation == "blend" else 0.0,
                     mean == "inverse",
-                    d_next,
-                    cd_next,
+                    d,  # in place: the kernel holds each row back while a block reads it
+                    cd,
                     rows,
+                    d_chunks(),
                 )
-            d, d_next = d_next, d
-            cd, cd_next = cd_next, cd
             an, anc = (n, cn) if anchor == "current" else (n0, cn0)
             with _LAUNCH:
                 _n_nb(
@@ -1567,6 +1706,7 @@ def solve_level_numba(
                     aff,
                     ch,
                     at_j,
+                    tot,
                     dys,
                     dxs,
                     kinv,
@@ -1580,7 +1720,7 @@ def solve_level_numba(
                     False,
                     rows,
                 )
-        del d_next, cd_next
+        del tot
         outs.append((d, n, cd, cn))
     d_t, n_t, cd_t, cn_t = _stack(outs, depth.device)
     return d_t, n_t, cd_t, cn_t
@@ -1828,7 +1968,7 @@ def kernels_cached(kernels: tuple | None = None) -> bool:
     """
     if not numba_available():
         return True
-    for kernel in kernels or (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb, _clean_nb):
+    for kernel in kernels or (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb, _clean_nb, _totals_nb):
         index = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
         if index is None:  # a NullCache: compiled in every process
             return False

@@ -125,9 +125,11 @@ def _evolve(conf: Tensor, support: Tensor, has_depth: Tensor) -> Tensor:
 BACKENDS = ("auto", "torch", "numba", "triton")
 
 
-def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
+def resolve_backend(backend: str, *tensors: Tensor | None, K: Tensor | None = None) -> str:
     """``auto``: the differentiable torch path when a gradient is wanted (grad mode on and an input
-    requires grad), else the fused kernels: numba on CPU, Triton on CUDA (``solver.fast``)."""
+    requires grad), else the fused kernels: numba on CPU, Triton on CUDA (``solver.fast``). The
+    numba kernels take rays with z = 1 (``K``'s last row (0, 0, 1), every camera model's): another
+    ``K`` is solved by torch."""
     from idnrefine.solver import fast
 
     if backend not in BACKENDS:
@@ -138,7 +140,7 @@ def resolve_backend(backend: str, *tensors: Tensor | None) -> str:
     if torch.is_grad_enabled() and any(t.requires_grad for t in ts):
         return "torch"
     dev = ts[0].device if ts else torch.device("cpu")
-    if dev.type == "cpu" and fast.numba_available():
+    if dev.type == "cpu" and fast.numba_available() and (K is None or fast.pinhole(K)):
         return "numba"
     if dev.type == "cuda":
         from idnrefine.solver import fast_triton  # imports triton: only where it can run
@@ -326,7 +328,7 @@ def solve_torch(
         raise ValueError(f"anchor must be 'current' or 'initial', got {opt.anchor!r}")
     offsets, levels, reach = tuple(opt.offsets), opt.levels, opt.reach
     sigma_spatial, sigma_color, prior_weight = opt.sigma_spatial, opt.sigma_color, opt.prior_weight
-    backend = resolve_backend(opt.backend, depth, normal, image, K, conf_depth, conf_normal)
+    backend = resolve_backend(opt.backend, depth, normal, image, K, conf_depth, conf_normal, K=K)
     if depth.dim() != 4 or depth.shape[1] != 1:
         raise ValueError(f"depth must be (B,1,H,W), got {tuple(depth.shape)}")
     b, _, h, w = depth.shape

@@ -165,7 +165,7 @@ def solve_tiled(
         raise ValueError(f"solve_tiled takes one view: depth (1,1,H,W), got {tuple(depth.shape)}")
     if anchor not in ("current", "initial"):
         raise ValueError(f"anchor must be 'current' or 'initial', got {anchor!r}")
-    backend = resolve_backend(opt.backend, depth, normal, image, K, conf_depth, conf_normal)
+    backend = resolve_backend(opt.backend, depth, normal, image, K, conf_depth, conf_normal, K=K)
     dtype = depth.dtype if depth.is_floating_point() else torch.float32
     item = torch.finfo(dtype).bits // 8
     budget = int(max_memory_bytes if max_memory_bytes is not None else default_memory())
