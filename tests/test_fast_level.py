@@ -412,3 +412,26 @@ def test_numba_kernels_take_rays_with_unit_z():
     out = solve(dt, None, it, odd, ct, iterations=1)  # auto: the torch reference
     ref = solve(dt, None, it, odd, ct, iterations=1, backend="torch")
     assert torch.equal(out.depth, ref.depth)
+
+
+@pytest.mark.parametrize("size", [(8, 10), (9, 7), (33, 64)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_downsample_row_loops_equal_the_pixel_loop_bit_for_bit(size, dtype):
+    """Pooling without normals (the pyramid's case) runs its full 2x2 blocks in branch-free row
+    loops; with normals every pixel goes through the general loop. Depth, confidence and image
+    must come out bit for bit the same (odd sizes: the last row / column by the general loop)."""
+    h, w = size
+    g = torch.Generator().manual_seed(h * w)
+    d = torch.rand(1, 1, h, w, generator=g, dtype=dtype) * 3
+    cd = torch.rand(1, 1, h, w, generator=g, dtype=dtype)
+    d[..., ::3, ::2] = 0.0  # holes: no weight there
+    cd[d == 0] = 0.0
+    cd[..., :2, :2] = 0.0  # a block without any weight
+    img = torch.rand(1, 3, h, w, generator=g, dtype=dtype) * 255
+    img[..., 0, 0] = -0.0
+    K = torch.tensor([[[20.0, 0, w / 2], [0, 20.0, h / 2], [0, 0, 1]]], dtype=dtype)
+    n = torch.nn.functional.normalize(torch.rand(1, 3, h, w, generator=g, dtype=dtype) - 0.5, dim=1)
+    rows = fast.downsample_numba(d, None, cd, None, img, K)
+    pixels = fast.downsample_numba(d, n, cd, cd.clone(), img, K)
+    for a, b in zip((rows[0], rows[2], rows[4]), (pixels[0], pixels[2], pixels[4])):
+        assert torch.equal(a, b) and torch.equal(torch.signbit(a), torch.signbit(b))

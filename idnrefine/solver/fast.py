@@ -1253,7 +1253,41 @@ def _downsample_kernel(d, n, cd, cn, img, sharpness, od, on, ocd, ocn, oimg, nor
     four = sharpness == 4.0
     for y2_ in prange(h2):
         y2 = np.int64(y2_)
-        for x2 in range(w2):
+        x_from = 0
+        if four and not normals and 2 * y2 + 1 < h:
+            # the full 2x2 blocks of a row pair, the pyramid's case, in loops without branches or
+            # calls that vectorise: the same float64 sums in the same order as the pixel loop below
+            x_from = w // 2
+            D0, D1, C0, C1 = d[2 * y2], d[2 * y2 + 1], cd[2 * y2], cd[2 * y2 + 1]
+            OD, OCD = od[y2], ocd[y2]
+            for x2 in range(x_from):
+                x = 2 * x2
+                c00 = np.float64(C0[x])
+                c01 = np.float64(C0[x + 1])
+                c10 = np.float64(C1[x])
+                c11 = np.float64(C1[x + 1])
+                w00 = (c00 * c00) * (c00 * c00)
+                w01 = (c01 * c01) * (c01 * c01)
+                w10 = (c10 * c10) * (c10 * c10)
+                w11 = (c11 * c11) * (c11 * c11)
+                sd = (((0.0 + w00 * np.float64(D0[x])) + w01 * np.float64(D0[x + 1])) + w10 * np.float64(D1[x])) + (
+                    w11 * np.float64(D1[x + 1])
+                )
+                scd = (((0.0 + w00 * c00) + w01 * c01) + w10 * c10) + w11 * c11
+                swd = (((0.0 + w00) + w01) + w10) + w11
+                OD[x2] = sd / (swd if swd > 0.0 else 1.0) if swd > 0.0 else 0.0
+                OCD[x2] = scd / (swd if swd > 0.0 else 1.0) if swd > 0.0 else 0.0
+            for c in range(nch):
+                I0, I1, OI = img[c, 2 * y2], img[c, 2 * y2 + 1], oimg[c, y2]
+                for x2 in range(x_from):  # in the image's dtype, as the pixel loop adds
+                    x = 2 * x2
+                    OI[x2] = 0.0
+                    OI[x2] += I0[x]
+                    OI[x2] += I0[x + 1]
+                    OI[x2] += I1[x]
+                    OI[x2] += I1[x + 1]
+                    OI[x2] /= 4.0
+        for x2 in range(x_from, w2):
             sd = 0.0
             scd = 0.0
             swd = 0.0
