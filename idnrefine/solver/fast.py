@@ -341,6 +341,33 @@ def _block(b_, nr, h, w):
     return y0, y1, (y1 - y0) * w, nr == 1
 
 
+def _chunk(t_, n_blocks, nch, nr, h):
+    """Chunk ``t_`` of ``nch`` runs of consecutive ``nr``-row blocks (:func:`_d_kernel`): its index
+    as int64, its blocks ``[b_lo, b_hi)`` and rows ``[Y0, Y1)``."""
+    t = np.int64(t_)  # prange's index may be unsigned (see _block)
+    b_lo = t * n_blocks // nch
+    b_hi = (t + 1) * n_blocks // nch
+    return t, b_lo, b_hi, b_lo * nr, min(b_hi * nr, h)
+
+
+def _held(y, Y0, reach, L):
+    """Where a chunk starting at row ``Y0`` holds its result row ``y`` (:func:`_d_kernel`): its first
+    ``reach`` rows each in a slot of their own, the others in a ring of ``L`` slots after them."""
+    return y - Y0 if y < Y0 + reach else reach + y % L
+
+
+def _write_back(out_d, out_cd, held_d, held_c, t, y_from, y_to, Y0, reach, L):
+    """Rows ``[y_from, y_to)`` of chunk ``t`` from where they are held into the maps; returns ``y_to``
+    (or ``y_from`` if the range is empty)."""
+    y = y_from
+    while y < y_to:
+        i = _held(y, Y0, reach, L)
+        out_d[y] = held_d[t, i]
+        out_cd[y] = held_c[t, i]
+        y += 1
+    return y
+
+
 def _totals_kernel(aff, ach, aat, dys, dxs, rows_per_block, out):
     """``out`` ``(H, W)``: per pixel the sum of its neighbours' affinity weights ``sum_k a_k``, over
     the spans and in the order the D- and N-steps visit them (blocks of ``rows_per_block`` rows,
@@ -514,33 +541,24 @@ def _d_kernel(
     TF = tot.reshape(hw)  # the weights' sum per pixel (_totals_kernel)
     # In place: out_d / out_cd may be depth / cd themselves (the level keeps no second pair of
     # maps, 2 maps fewer). Each of ``nch`` chunks of consecutive blocks runs its blocks in order and
-    # keeps their results in a ring of L rows until no later block of the chunk reads those rows
-    # (``reach`` rows past a block: the largest |dy|, one more for a span wrapping across a row
-    # end); a chunk's first and last ``reach`` rows, which the chunks beside it read, are written
-    # after every chunk is done. So every block reads the maps as they were: a Jacobi step, as before.
+    # holds their results (_held: a ring of L rows) until no later block of the chunk reads those
+    # rows (``reach`` rows past a block: |dy| and the rows a span's |dx| wraps across, at most); a
+    # chunk's first and last ``reach`` rows, which the chunks beside it read, are written after every
+    # chunk is done. So every block reads the maps as they were: a Jacobi step, as before.
     reach = 0
     for k in range(nk):
         reach = max(reach, abs(dys[k]) + (abs(dxs[k]) + w - 1) // w)
     L = reach + nr_max
     nch = max(1, min(n_blocks, chunks))
-    front_d = np.empty((nch, reach, w), dt)
-    front_c = np.empty((nch, reach, w), dt)
-    ring_d = np.empty((nch, L, w), dt)
-    ring_c = np.empty((nch, L, w), dt)
+    held_d = np.empty((nch, reach + L, w), dt)  # per chunk: its first rows, then a ring (_held)
+    held_c = np.empty((nch, reach + L, w), dt)
     for t_ in prange(nch):
-        t = np.int64(t_)  # prange's index may be unsigned (see _block)
-        b_lo = t * n_blocks // nch
-        b_hi = (t + 1) * n_blocks // nch
-        Y0 = b_lo * nr_max
-        Y1 = min(b_hi * nr_max, h)
+        t, b_lo, b_hi, Y0, Y1 = _chunk(t_, n_blocks, nch, nr_max, h)
         wb = Y0 + reach  # the next row to write back from the ring
         for b_ in range(b_lo, b_hi):
             y0, y1, n, cut = _block(b_, nr_max, h, w)
             # rows no block from this one on reads (nor the next chunk: below Y1 - reach)
-            while wb < min(y0 - reach, Y1 - reach):
-                out_d[wb] = ring_d[t, wb % L]
-                out_cd[wb] = ring_c[t, wb % L]
-                wb += 1
+            wb = _write_back(out_d, out_cd, held_d, held_c, t, wb, min(y0 - reach, Y1 - reach), Y0, reach, L)
             rx = np.empty(n, dt)
             ry = np.empty(n, dt)
             lim = np.empty(n, dt)
@@ -667,12 +685,8 @@ def _d_kernel(
                 VOr = vouch[o : o + w]
                 TOr = TF[y * w : y * w + w]
                 # the block's rows wait in the chunk's buffers until no block reads them any more
-                if y < Y0 + reach:
-                    OD = front_d[t, y - Y0]
-                    OCD = front_c[t, y - Y0]
-                else:
-                    OD = ring_d[t, y % L]
-                    OCD = ring_c[t, y % L]
+                OD = held_d[t, _held(y, Y0, reach, L)]
+                OCD = held_c[t, _held(y, Y0, reach, L)]
                 for x in range(w):
                     d_i = DR[x]
                     nm = NUMr[x]
@@ -695,20 +709,11 @@ def _d_kernel(
                     # has_depth is "depth > 0" of the stored map
                     OCD[x] = kept if new > zero else zero
 
-        while wb < Y1 - reach:
-            out_d[wb] = ring_d[t, wb % L]
-            out_cd[wb] = ring_c[t, wb % L]
-            wb += 1
+        _write_back(out_d, out_cd, held_d, held_c, t, wb, Y1 - reach, Y0, reach, L)
     for t_ in prange(nch):  # the chunks' boundary rows, now that no block reads them
-        t = np.int64(t_)
-        Y0 = (t * n_blocks // nch) * nr_max
-        Y1 = min(((t + 1) * n_blocks // nch) * nr_max, h)
-        for y in range(Y0, min(Y0 + reach, Y1)):
-            out_d[y] = front_d[t, y - Y0]
-            out_cd[y] = front_c[t, y - Y0]
-        for y in range(max(Y0 + reach, Y1 - reach), Y1):
-            out_d[y] = ring_d[t, y % L]
-            out_cd[y] = ring_c[t, y % L]
+        t, _, _, Y0, Y1 = _chunk(t_, n_blocks, nch, nr_max, h)
+        _write_back(out_d, out_cd, held_d, held_c, t, Y0, min(Y0 + reach, Y1), Y0, reach, L)
+        _write_back(out_d, out_cd, held_d, held_c, t, max(Y0 + reach, Y1 - reach), Y1, Y0, reach, L)
 
 
 def _fit_terms(a, d_j, c_j, d_i, sc, g, rx, ry, rz, sx, sy, sz):
@@ -1372,6 +1377,9 @@ if HAVE_NUMBA:
     _block_span = njit(cache=True, inline="always", error_model="numpy")(_block_span)
     _block_count = njit(cache=True, inline="always", error_model="numpy")(_block_count)
     _block = njit(cache=True, inline="always", error_model="numpy")(_block)
+    _chunk = njit(cache=True, inline="always", error_model="numpy")(_chunk)
+    _held = njit(cache=True, inline="always", error_model="numpy")(_held)
+    _write_back = njit(cache=True, inline="always", error_model="numpy")(_write_back)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
     _d_sums = njit(cache=True, inline="always", error_model="numpy")(_d_sums)
