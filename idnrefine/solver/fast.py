@@ -402,9 +402,12 @@ def _ray_step(kinv, dx, dy, step):
     return step[0], step[1], step[2]
 
 
-def _plane_test(nx, ny, nz, rx, ry, rz, sx, sy, sz, lim, d_j, r_min, r_max, minus_one, zero):
+def _plane_test(nx, ny, nz, rx, ry, sx, sy, lim, d_j, r_min, r_max, minus_one, zero):
     """Whether neighbour ``j``'s plane (normal ``n``, ray ``r_i + s``) reaches pixel ``i`` (ray ``r``)
     in front of it with a plausible depth ratio, and the ratio's numerator and denominator.
+
+    Rays' z is 1 and the step's z 0 (:func:`unit_rz`), so the z terms are ``n_z`` itself: bit for
+    bit ``n_z * 1`` and ``n_z * (1 + 0)``, two multiplications fewer per neighbour.
 
     ``r_min < pnum / pd < r_max`` is tested without dividing (``pd < 0`` flips the tests): the
     D-step's divisions were its cost (3 -> 1 per neighbour: 1.1-1.25x, measured). NaN and inf fail
@@ -414,8 +417,8 @@ def _plane_test(nx, ny, nz, rx, ry, rz, sx, sy, sz, lim, d_j, r_min, r_max, minu
     Returns:
         ``pnum, pd, ok`` (``pd`` is -1 where the plane is not in front).
     """
-    pden = nx * rx + ny * ry + nz * rz
-    pnum = nx * (rx + sx) + ny * (ry + sy) + nz * (rz + sz)
+    pden = nx * rx + ny * ry + nz
+    pnum = nx * (rx + sx) + ny * (ry + sy) + nz
     front = pden < lim
     pd = pden if front else minus_one
     return pnum, pd, front & (pnum < r_min * pd) & (pnum > r_max * pd) & (d_j > zero)
@@ -430,12 +433,12 @@ def _d_sums(rows, cst, blend, inverse):
     loop-invariant tests itself: the plane propagation ran the blend's arithmetic with a zero
     factor). The blend is the reference's formula (``steps.d_step``) as written there."""
     A, DJ, NX, NY, NZ, CD, CN, RX, RY, LIM, NUM, DEN, VO = rows
-    sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full = cst
+    sx, sy, r_min, r_max, minus_one, zero, one, inv_full = cst
     for i in range(DJ.shape[0]):
         a = _weight(A[i])
         d_j = DJ[i]
         pnum, pd, ok = _plane_test(
-            NX[i], NY[i], NZ[i], RX[i], RY[i], one, sx, sy, sz, LIM[i], d_j, r_min, r_max, minus_one, zero
+            NX[i], NY[i], NZ[i], RX[i], RY[i], sx, sy, LIM[i], d_j, r_min, r_max, minus_one, zero
         )
         c_nj = CN[i]
         ca = CD[i] * a
@@ -604,8 +607,8 @@ def _d_kernel(
                 if hi <= lo:
                     continue  # no pixel of the block has this neighbour: weight 0 in every sum
                 dx = dxs[k]
-                # ray of j as r_i + K^-1 (dx, dy, 0), like the reference
-                sx, sy, sz = _ray_step(kinv, dx, dys[k], step)
+                # ray of j as r_i + K^-1 (dx, dy, 0), like the reference (its z step is 0: unit_rz)
+                sx, sy, _ = _ray_step(kinv, dx, dys[k], step)
                 # 0-based 1-D slices: numba's negative-index wrap-around test on a signed index is a
                 # branch per load that kept LLVM from vectorising (4.7x, measured)
                 A = AF[ach[k], ga + lo : ga + hi]  # weights: _weight(A[i]) (bfloat16 or float)
@@ -625,7 +628,7 @@ def _d_kernel(
                 FD = fb_den[lo:hi]
                 FV = fb_vouch[lo:hi]
                 rows = (A, DJ, NX, NY, NZ, CD, CN, RX, RY, LIM, NUM, DEN, VO)
-                cs = (sx, sy, sz, r_min, r_max, minus_one, zero, one, inv_full)
+                cs = (sx, sy, r_min, r_max, minus_one, zero, one, inv_full)
                 # the loop specialised per mode (_d_sums): D-step 0.83x for the plane propagation
                 if blended:
                     if inverse:
@@ -649,10 +652,8 @@ def _d_kernel(
                             NZ[i],
                             RX[i],
                             RY[i],
-                            one,
                             sx,
                             sy,
-                            sz,
                             LIM[i],
                             d_j,
                             r_min,
@@ -716,31 +717,36 @@ def _d_kernel(
         _write_back(out_d, out_cd, held_d, held_c, t, max(Y0 + reach, Y1 - reach), Y1, Y0, reach, L)
 
 
-def _fit_terms(a, d_j, c_j, d_i, sc, g, rx, ry, rz, sx, sy, sz):
+def _fit_terms(a, d_j, c_j, d_i, sc, rx, ry, sx, sy, gx, gy):
     """Neighbour ``j``'s plane-fit weight ``c_j a`` and its offset ``(dp, dq, dz)`` from pixel ``i``
     in pixel-footprint units: ``P_j - P_i = (d_j - d_i) r_j + d_i (r_j - r_i)``, no cancellation
-    of two nearly equal points (in float32 that cost ~5e-5 relative at f ~ 500 px)."""
+    of two nearly equal points (in float32 that cost ~5e-5 relative at f ~ 500 px).
+
+    Scaled by ``sc = f / d_i``, the second term is ``f (r_j - r_i) = (gx, gy, 0)``: the same for
+    every pixel with depth (pixels without one have no fit), and 0 in z as rays' z is 1
+    (:func:`unit_rz`), so ``dz`` is ``e`` itself: five multiplications and one stream fewer per
+    neighbour. In float32 bit for bit the per-pixel ``d_i sc`` it replaces (that rounds to f); in
+    float64 ``d_i (f / d_i)`` could be an ulp off f, so float64 results moved by ~1e-11."""
     e = (d_j - d_i) * sc
-    return c_j * a, e * (rx + sx) + g * sx, e * (ry + sy) + g * sy, e * (rz + sz) + g * sz
+    return c_j * a, e * (rx + sx) + gx, e * (ry + sy) + gy, e
 
 
 def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
     """Adds neighbour ``nb = (affinity channel, weights' flat offset, maps' flat offset,
-    K^-1 (dx, dy, 0))`` of the block's pixels ``[x0, x1)`` to the plane-fit sums ``sums``; ``aff``
-    ``(C, H W)``, ``depth``, ``cd`` ``(H W,)`` (flat maps, :func:`_block_span`); ``own``: the block's
-    depth, footprint scales and rays. 0-based 1-D slices, so that the loop vectorises
-    (:func:`_d_kernel`)."""
+    K^-1 (dx, dy, 0)'s x and y, f times them)`` of the block's pixels ``[x0, x1)`` to the plane-fit
+    sums ``sums``; ``aff`` ``(C, H W)``, ``depth``, ``cd`` ``(H W,)`` (flat maps,
+    :func:`_block_span`); ``own``: the block's depth, footprint scales and rays' x and y. 0-based
+    1-D slices, so that the loop vectorises (:func:`_d_kernel`)."""
     if x1 <= x0:
         return
-    c, ga, g, sx, sy, sz = nb
-    DIr, SCr, DSr, RXr, RYr, rz1 = own
+    c, ga, g, sx, sy, gx, gy = nb
+    DIr, SCr, RXr, RYr = own
     s11, s12, s22, t1, t2, szz, sw = sums
     A = aff[c, ga + x0 : ga + x1]  # weights: _weight(A[i]) (bfloat16 or float)
     DJ = depth[g + x0 : g + x1]
     CD = cd[g + x0 : g + x1]
     DI = DIr[x0:x1]
     SC = SCr[x0:x1]
-    DS = DSr[x0:x1]
     RX = RXr[x0:x1]
     RY = RYr[x0:x1]
     S11 = s11[x0:x1]
@@ -752,7 +758,7 @@ def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
     SW = sw[x0:x1]
     for i in range(x1 - x0):
         a = _weight(A[i])
-        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], DI[i], SC[i], DS[i], RX[i], RY[i], rz1, sx, sy, sz)
+        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], DI[i], SC[i], RX[i], RY[i], sx, sy, gx, gy)
         S11[i] += wk * dp * dp
         S12[i] += wk * dp * dq
         S22[i] += wk * dq * dq
@@ -764,9 +770,9 @@ def _fit_one(aff, depth, cd, own, sums, x0, x1, nb):
 
 def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
     """:func:`_fit_one` for two neighbours in one pass (the first's terms added first, as two passes)."""
-    c, ga, g, sx, sy, sz = nb
-    c2, ga2, g2, tx, ty, tz = nb2
-    DIr, SCr, DSr, RXr, RYr, rz1 = own
+    c, ga, g, sx, sy, gx, gy = nb
+    c2, ga2, g2, tx, ty, hx, hy = nb2
+    DIr, SCr, RXr, RYr = own
     s11, s12, s22, t1, t2, szz, sw = sums
     A = aff[c, ga + x0 : ga + x1]
     DJ = depth[g + x0 : g + x1]
@@ -776,7 +782,6 @@ def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
     CD2 = cd[g2 + x0 : g2 + x1]
     DI = DIr[x0:x1]
     SC = SCr[x0:x1]
-    DS = DSr[x0:x1]
     RX = RXr[x0:x1]
     RY = RYr[x0:x1]
     S11 = s11[x0:x1]
@@ -789,13 +794,12 @@ def _fit_pair(aff, depth, cd, own, sums, x0, x1, nb, nb2):
     for i in range(x1 - x0):
         di = DI[i]
         sci = SC[i]
-        gi = DS[i]
         rxi = RX[i]
         ryi = RY[i]
         a = _weight(A[i])
-        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], di, sci, gi, rxi, ryi, rz1, sx, sy, sz)
+        wk, dp, dq, dz = _fit_terms(a, DJ[i], CD[i], di, sci, rxi, ryi, sx, sy, gx, gy)
         a2 = _weight(A2[i])
-        wk2, dp2, dq2, dz2 = _fit_terms(a2, DJ2[i], CD2[i], di, sci, gi, rxi, ryi, rz1, tx, ty, tz)
+        wk2, dp2, dq2, dz2 = _fit_terms(a2, DJ2[i], CD2[i], di, sci, rxi, ryi, tx, ty, hx, hy)
         S11[i] = (S11[i] + wk * dp * dp) + wk2 * dp2 * dp2
         S12[i] = (S12[i] + wk * dp * dq) + wk2 * dp2 * dq2
         S22[i] = (S22[i] + wk * dq * dq) + wk2 * dq2 * dq2
@@ -862,7 +866,7 @@ def _n_kernel(
     for b_ in prange(n_blocks):
         y0, y1, n, cut = _block(b_, nr_max, h, w)
         # constants in the maps' dtype: a Python float would promote a float32 loop to float64
-        cst = np.empty(17, dt)
+        cst = np.empty(18, dt)
         cst[0] = 0.0
         cst[1] = 1.0
         cst[2] = 2.0
@@ -874,12 +878,12 @@ def _n_kernel(
         cst[8] = fit_spread
         cst[9] = conf_eps
         cst[10] = math.inf
+        cst[17] = focal
         zero, one, two, lim, tiny, alp, dec = cst[0], cst[1], cst[2], cst[3], cst[4], cst[5], cst[6]
-        rel, fsp, ceps, inf = cst[7], cst[8], cst[9], cst[10]
+        rel, fsp, ceps, inf, fdt = cst[7], cst[8], cst[9], cst[10], cst[17]
         rx = np.empty(n, dt)
         ry = np.empty(n, dt)
         scale = np.empty(n, dt)
-        dscale = np.empty(n, dt)
         s11 = np.zeros(n, dt)
         s12 = np.zeros(n, dt)
         s22 = np.zeros(n, dt)
@@ -896,34 +900,31 @@ def _n_kernel(
             RXr = rx[o : o + w]
             RYr = ry[o : o + w]
             SCr = scale[o : o + w]
-            DSr = dscale[o : o + w]
             for x in range(w):  # float columns: an int-to-float per lane does not vectorise
                 d_i = np.float64(DR[x])
                 fx = xs64[x]
                 RXr[x] = kinv[0, 0] * fx + q0
                 RYr[x] = kinv[1, 0] * fx + q1
-                sc = focal / (d_i if d_i > 0.0 else 1.0)
-                SCr[x] = sc
-                DSr[x] = d_i * sc  # focal, or 0 without depth
+                SCr[x] = focal / (d_i if d_i > 0.0 else 1.0)
         sums = (s11, s12, s22, t1, t2, szz, sw)
-        own = (DF[y0 * w : y1 * w], scale, dscale, rx, ry, one)  # rays' z: 1 (unit_rz)
+        own = (DF[y0 * w : y1 * w], scale, rx, ry)  # rays' z: 1 (unit_rz)
         k = 0
         while k < nk:
             x0, x1, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
-            sx, sy, sz = _ray_step(kinv, dxs[k], dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
+            sx, sy, _ = _ray_step(kinv, dxs[k], dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0), z 0
             # a neighbour and the opposite one (the next in the table) in one pass where both
             # exist: the pixel's own values and the 8 sums are loaded and stored once for two (the
             # loop is bound by its loads and stores); the same sums in the same order as two passes
             k += 1
             if x1 <= x0:
                 continue
-            nb = (ach[k - 1], ga, g, sx, sy, sz)
+            nb = (ach[k - 1], ga, g, sx, sy, fdt * sx, fdt * sy)  # f (r_j - r_i): _fit_terms
             lo = hi = x1  # the range both exist in: none
             if k < nk and dys[k] == -dys[k - 1] and dxs[k] == -dxs[k - 1]:
                 x02, x12, g2, ga2 = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
                 if x12 > x02 and min(x1, x12) > max(x0, x02):
-                    tx, ty, tz = _ray_step(kinv, dxs[k], dys[k], step)
-                    nb2 = (ach[k], ga2, g2, tx, ty, tz)
+                    tx, ty, _ = _ray_step(kinv, dxs[k], dys[k], step)
+                    nb2 = (ach[k], ga2, g2, tx, ty, fdt * tx, fdt * ty)
                     k += 1
                     lo = max(x0, x02)
                     hi = min(x1, x12)
