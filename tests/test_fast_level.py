@@ -435,3 +435,44 @@ def test_downsample_row_loops_equal_the_pixel_loop_bit_for_bit(size, dtype):
     pixels = fast.downsample_numba(d, n, cd, cd.clone(), img, K)
     for a, b in zip((rows[0], rows[2], rows[4]), (pixels[0], pixels[2], pixels[4])):
         assert torch.equal(a, b) and torch.equal(torch.signbit(a), torch.signbit(b))
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("bf16", [None, False])
+def test_affinity_of_a_colour_guide_in_one_pass_equals_the_channel_passes(dtype, bf16):
+    """A 3-channel guide's weights are made in one loop per row and neighbour; any other guide by
+    channel passes. A fourth channel of zeros adds exactly +0 to every colour distance, so the
+    channel passes over it must give the one-pass weights bit for bit (odd sizes, an offset wider
+    than the image, NaN, inf and -0 pixels)."""
+    g = np.random.default_rng(7)
+    image = (g.random((3, 19, 26)) * 255).astype(dtype)
+    image[0, 2, 3], image[1, 4, 5], image[2, 6, 6], image[1, 0, 0] = np.nan, np.inf, -0.0, 1e-30
+    four = np.concatenate([image, np.zeros((1,) + image.shape[1:], dtype)])
+    for offsets in ((1, 3, 5, 10), (2, 30)):
+        one = fast.compact_affinity(image, offsets, 5.0, 50.0, dtype=dtype, bf16=bf16)
+        passes = fast.compact_affinity(four, offsets, 5.0, 50.0, dtype=dtype, bf16=bf16)
+        assert one.dtype == passes.dtype and np.array_equal(one.view(np.uint8), passes.view(np.uint8))
+    assert np.count_nonzero(one) > 0
+
+
+def test_a_weight_narrows_to_bfloat16_rounding_ties_to_even():
+    """The one-pass affinity's per-weight rounding (``fast._narrow_weight``) is torch's bfloat16:
+    ties (low 16 bits 0x8000) go to the even neighbour, which random weights almost never hit."""
+    numba = pytest.importorskip("numba")
+
+    @numba.njit
+    def narrow(vals, out):
+        for i in range(vals.shape[0]):
+            out[i] = fast._narrow_weight(vals[i], out)
+
+    bits = np.array([0x3F808000, 0x3F818000, 0x3F80_7FFF, 0x3F80_8001, 0x0000_8000, 0x7F7F_7FFF], np.uint32)
+    rnd = np.random.default_rng(3).random(1000, np.float32)
+    vals = np.concatenate([bits.view(np.float32), rnd, np.zeros(1, np.float32)])
+    out = np.empty(vals.shape, np.uint16)
+    narrow(vals, out)
+    want = torch.from_numpy(vals).to(torch.bfloat16).view(torch.int16).numpy().view(np.uint16)
+    assert np.array_equal(out, want)
+    assert list(out[:2]) == [0x3F80, 0x3F82]
+    f64 = np.empty(3, np.float64)
+    narrow(np.array([0.1, 0.2, 0.3]), f64)  # float weights are stored as they are
+    assert list(f64) == [0.1, 0.2, 0.3]

@@ -149,6 +149,15 @@ def _store_weights(dst, vals, bits, tmp):
         dst[:] = vals[: dst.shape[0]]
 
 
+def _narrow_weight(v, dst):
+    """``v`` as an element of ``dst``: bfloat16 bits (round to nearest even, as
+    :func:`_store_weights`) where ``dst`` is ``uint16``, else ``v`` itself."""
+    if dst.dtype == np.uint16:
+        u = int(np.array(v, np.float32).view(np.uint32))
+        return np.uint16((u + 0x7FFF + ((u >> 16) & 1)) >> 16)
+    return v
+
+
 if HAVE_NUMBA:
     from llvmlite import ir as _ir
     from numba.core import types as _nbt
@@ -229,6 +238,17 @@ if HAVE_NUMBA:
             return lambda a: _bits_to_f32(np.uint32(a) << np.uint32(16))
         return lambda a: a
 
+    @overload(_narrow_weight, inline="always")
+    def _narrow_weight_ov(v, dst):
+        if dst.dtype == _nbt.uint16:
+
+            def narrow(v, dst):
+                u = _f32_bits(v)
+                return np.uint16((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
+
+            return narrow
+        return lambda v, dst: v
+
     @overload(_store_weights, inline="always")
     def _store_weights_ov(dst, vals, bits, tmp):
         if dst.dtype == _nbt.uint16:
@@ -253,11 +273,36 @@ if HAVE_NUMBA:
 # ----------------------------------------------------------------------------- kernels (numba)
 
 
+def _affinity_row3(image, y, yy, xo, n, cst, row):
+    """:func:`_affinity_kernel`'s weights of one row and neighbour for a 3-channel guide in one loop:
+    row ``y`` against row ``yy`` shifted by ``xo``, ``n`` pixels (the rest of ``row`` 0); ``cst``:
+    the kernel's constants. The colour distance sums the channels in the channel passes' order
+    (``0 + t0^2`` is ``t0^2``), so it is their weight bit for bit."""
+    inv_sc, cp, spatial, zero = cst[0], cst[1], cst[2], cst[3]
+    A0 = image[0, y, 0:n]
+    A1 = image[1, y, 0:n]
+    A2 = image[2, y, 0:n]
+    B0 = image[0, yy, xo : xo + n]
+    B1 = image[1, yy, xo : xo + n]
+    B2 = image[2, yy, xo : xo + n]
+    for i in range(n):
+        t0 = A0[i] - B0[i]
+        t1 = A1[i] - B1[i]
+        t2 = A2[i] - B2[i]
+        d = ((zero + t0 * t0) + t1 * t1) + t2 * t2
+        v = _exp(spatial - min(d * inv_sc, cp))
+        row[i] = _narrow_weight(v, row)
+    for i in range(n, row.shape[0]):
+        row[i] = _narrow_weight(zero, row)
+
+
 def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
     """``out[2m]`` = weight to the neighbour ``(o_m, 0)`` below, ``out[2m+1]`` to ``(0, o_m)`` right.
 
     Per row and offset, channels outer and pixels inner on 0-based row slices (1.8x faster than
-    pixel-outer with bounds tests, measured).
+    pixel-outer with bounds tests, measured); a 3-channel guide (every colour image) in one pass
+    per row instead: the colour distance, the weight and its bfloat16 rounding in one loop, the
+    same sums in the same order, so the same weights bit for bit (0.87x at 2048x2048, alternated).
     """
     c, h, w = image.shape
     dt = image.dtype  # the level's dtype: float32 weights are stored as bfloat16 anyway
@@ -281,6 +326,9 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                 yy = y + o if which == 0 else y
                 n = (w if yy < h else 0) if which == 0 else max(w - o, 0)
                 xo = 0 if which == 0 else o
+                if n > 0 and c == 3:
+                    _affinity_row3(image, y, yy, xo, n, cst, out[ch_out, y])
+                    continue
                 for x in range(w):
                     d2[x] = zero
                 if n > 0:
@@ -1371,6 +1419,7 @@ def _clean_kernel(depth, conf, conf_eps, out_d, out_c):
 
 
 if HAVE_NUMBA:
+    _affinity_row3 = njit(cache=True, error_model="numpy")(_affinity_row3)
     _slopes_t = njit(cache=True, inline="always", error_model="numpy")(_slopes_t)
     _fit_terms = njit(cache=True, inline="always", error_model="numpy")(_fit_terms)
     _fit_one = njit(cache=True, inline="always", error_model="numpy")(_fit_one)
