@@ -1,4 +1,5 @@
-"""The solve's one-pass input cleaning (``fast.clean_numba``) equals the torch form bit for bit."""
+"""The solve's one-pass input cleaning (``fast.clean_numba``) and output step (``fast.finish_numba``) equal
+the torch forms bit for bit."""
 
 from __future__ import annotations
 
@@ -86,3 +87,27 @@ def test_want_coarser_counts():
     m[..., 4:12, 4:12] = False  # 75 % covered, but the hole's centre is 4 px from data
     assert want_coarser(m, reach)
     assert not want_coarser(m, 4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_finish_numba_matches_torch(dtype):
+    """The output step, in place: 0 where depth is not > 0, confidences clamped (NaN, -0 kept)."""
+    d, c = _maps(dtype)
+    cn = torch.flip(c, (-1,)).contiguous()
+    empty = ~(d > 0)
+    want = (d.masked_fill(empty, 0.0), c.masked_fill(empty, 0.0).clamp_(0, 1), cn.masked_fill(empty, 0.0).clamp_(0, 1))
+    ptrs = [t.data_ptr() for t in (d, c, cn)]
+    assert fast.finish_numba(d, c, cn)
+    for got, ref in zip((d, c, cn), want):
+        assert _same(got, ref)
+    assert [t.data_ptr() for t in (d, c, cn)] == ptrs
+    assert bool(torch.signbit(c).any()) and bool(c.isnan().any())  # -0 and NaN confidences were kept
+
+
+def test_finish_numba_declines_what_it_does_not_take():
+    d, c = _maps(torch.float32)
+    keep = d.clone()
+    assert not fast.finish_numba(d, c, c.double())  # two dtypes
+    assert not fast.finish_numba(d, c, c[..., :5])  # two shapes
+    assert not fast.finish_numba(d[..., ::2], c[..., ::2], c[..., ::2])  # not contiguous: the torch form
+    assert _same(d, keep)

@@ -581,7 +581,7 @@ def test_kernels_cached_reads_numbas_index(monkeypatch):
     from idnrefine.solver import fast
 
     kernels = (fast._affinity_nb, fast._d_nb, fast._n_nb, fast._upsample_nb, fast._downsample_nb, fast._clean_nb,
-               fast._totals_nb)
+               fast._totals_nb, fast._finish_nb)
     assert isinstance(fast.kernels_cached(), bool)
     for k in kernels:  # what numba's own index says, per kernel
         monkeypatch.setattr(k._cache._cache_file, "_load_index", lambda: {("sig",): "x.1.nbc"})

@@ -1418,6 +1418,31 @@ def _clean_kernel(depth, conf, conf_eps, out_d, out_c):
             OC[x] = min(c, one) if keep else zero
 
 
+def _finish_kernel(depth, conf_d, conf_n):
+    """``solve()``'s last step on its own maps, in place (rows of ``(R, W)`` maps): where depth is
+    not > 0 all three become 0, elsewhere the confidences are clamped to [0, 1] (NaN and -0 kept,
+    as torch's ``clamp_``). The torch form made 5 full-size passes and 2 masks (~25 ms at 4 MP)."""
+    rows, w = depth.shape
+    for r in prange(rows):
+        cst = np.empty(2, depth.dtype)  # constants in the maps' dtype
+        cst[0] = 0.0
+        cst[1] = 1.0
+        zero, one = cst[0], cst[1]
+        D = depth[r]
+        C = conf_d[r]
+        N = conf_n[r]
+        for x in range(w):
+            d = D[x]
+            filled = d > zero
+            c = C[x]
+            c = zero if c < zero else (one if c > one else c)
+            cn = N[x]
+            cn = zero if cn < zero else (one if cn > one else cn)
+            D[x] = d if filled else zero
+            C[x] = c if filled else zero
+            N[x] = cn if filled else zero
+
+
 if HAVE_NUMBA:
     _affinity_row3 = njit(cache=True, error_model="numpy")(_affinity_row3)
     _slopes_t = njit(cache=True, inline="always", error_model="numpy")(_slopes_t)
@@ -1439,6 +1464,7 @@ if HAVE_NUMBA:
     _upsample_nb = jit_kernel(_upsample_kernel)
     _downsample_nb = jit_kernel(_downsample_kernel)
     _clean_nb = jit_kernel(_clean_kernel)
+    _finish_nb = jit_kernel(_finish_kernel)
     _totals_nb = jit_kernel(_totals_kernel)
 
 
@@ -2018,6 +2044,22 @@ def clean_numba(depth: Tensor, conf: Tensor) -> tuple[Tensor, Tensor] | None:
     return out_d, out_c
 
 
+def finish_numba(depth: Tensor, conf_d: Tensor, conf_n: Tensor) -> bool:
+    """``solve()``'s output step on its own maps, in place (:func:`_finish_kernel`): depth and both
+    confidences 0 where depth is not > 0, the confidences clamped to [0, 1], bit for bit the torch
+    form's. Returns False (nothing done) where the maps are not contiguous CPU float maps of one
+    shape and dtype."""
+    _require_numba()
+    if not (depth.shape == conf_d.shape == conf_n.shape and depth.dtype == conf_d.dtype == conf_n.dtype):
+        return False
+    views = [_row_view(t) for t in (depth, conf_d, conf_n)]
+    if any(v is None for v in views):
+        return False
+    with _LAUNCH:
+        _finish_nb(*views)
+    return True
+
+
 def _load_trim() -> Any:
     import ctypes
     import ctypes.util
@@ -2060,7 +2102,16 @@ def kernels_cached(kernels: tuple | None = None) -> bool:
     """
     if not numba_available():
         return True
-    for kernel in kernels or (_affinity_nb, _d_nb, _n_nb, _upsample_nb, _downsample_nb, _clean_nb, _totals_nb):
+    for kernel in kernels or (
+        _affinity_nb,
+        _d_nb,
+        _n_nb,
+        _upsample_nb,
+        _downsample_nb,
+        _clean_nb,
+        _totals_nb,
+        _finish_nb,
+    ):
         index = getattr(getattr(kernel, "_cache", None), "_cache_file", None)
         if index is None:  # a NullCache: compiled in every process
             return False

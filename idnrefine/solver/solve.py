@@ -414,8 +414,10 @@ def solve_torch(
     assert prior is not None  # the pyramid has at least one level
     d, n, cd, cn, _, _ = prior
     del prior
+    if fused and fast.finish_numba(d, cd, cn):  # the kernels' own buffers, no gradient: in place
+        return SolveResult(depth=d, normal=n, confidence=cd, confidence_normal=cn, levels=n_levels)
     filled = d > 0
-    if fused:  # the kernels' own buffers, no gradient: in place
+    if fused:
         empty = ~filled
         return SolveResult(
             depth=d.masked_fill_(empty, 0.0),
