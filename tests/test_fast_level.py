@@ -456,7 +456,7 @@ def test_affinity_of_a_colour_guide_in_one_pass_equals_the_channel_passes(dtype,
 
 
 def test_a_weight_narrows_to_bfloat16_rounding_ties_to_even():
-    """The one-pass affinity's per-weight rounding (``fast._narrow_weight``) is torch's bfloat16:
+    """The affinity's per-weight rounding (``fast._narrow_weight``, both paths) is torch's bfloat16:
     ties (low 16 bits 0x8000) go to the even neighbour, which random weights almost never hit."""
     numba = pytest.importorskip("numba")
 

@@ -137,25 +137,19 @@ def _exp(x):
     return math.exp(x) if x >= -708.0 else 0.0
 
 
-def _store_weights(dst, vals, bits, tmp):
-    """``dst[:] = vals``; bfloat16 (round to nearest even) where ``dst`` is ``uint16``, via the
-    float32 row ``tmp`` (``bits``: ``tmp`` seen as ``uint32``)."""
-    if dst.dtype == np.uint16:
-        n = dst.shape[0]
-        tmp[:n] = vals[:n]
-        u = bits[:n]
-        dst[:] = ((u + 0x7FFF + ((u >> 16) & 1)) >> 16).astype(np.uint16)
-    else:
-        dst[:] = vals[: dst.shape[0]]
-
-
 def _narrow_weight(v, dst):
-    """``v`` as an element of ``dst``: bfloat16 bits (round to nearest even, as
-    :func:`_store_weights`) where ``dst`` is ``uint16``, else ``v`` itself."""
+    """``v`` as an element of ``dst``: bfloat16 bits (a float32's upper 16 bits, rounded to nearest
+    even) where ``dst`` is ``uint16``, else ``v`` itself."""
     if dst.dtype == np.uint16:
         u = int(np.array(v, np.float32).view(np.uint32))
         return np.uint16((u + 0x7FFF + ((u >> 16) & 1)) >> 16)
     return v
+
+
+def _store_weights(dst, vals):
+    """``dst[:] = vals``, each narrowed by :func:`_narrow_weight`."""
+    for i in range(dst.shape[0]):
+        dst[i] = _narrow_weight(vals[i], dst)
 
 
 if HAVE_NUMBA:
@@ -250,24 +244,12 @@ if HAVE_NUMBA:
         return lambda v, dst: v
 
     @overload(_store_weights, inline="always")
-    def _store_weights_ov(dst, vals, bits, tmp):
-        if dst.dtype == _nbt.uint16:
-
-            def narrow(dst, vals, bits, tmp):
-                n = dst.shape[0]
-                for i in range(n):
-                    tmp[i] = vals[i]
-                for i in range(n):
-                    u = bits[i]
-                    dst[i] = np.uint16((u + np.uint32(0x7FFF) + ((u >> np.uint32(16)) & np.uint32(1))) >> np.uint32(16))
-
-            return narrow
-
-        def copy(dst, vals, bits, tmp):
+    def _store_weights_ov(dst, vals):
+        def store(dst, vals):
             for i in range(dst.shape[0]):
-                dst[i] = vals[i]
+                dst[i] = _narrow_weight(vals[i], dst)
 
-        return copy
+        return store
 
 
 # ----------------------------------------------------------------------------- kernels (numba)
@@ -310,8 +292,6 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
         y = np.int64(y_)  # prange's index may be unsigned: uint64 + int64 would be float64
         d2 = np.empty(w, dt)
         vals = np.empty(w, dt)
-        bits = np.empty(w, np.uint32)
-        tmp = bits.view(np.float32)
         cst = np.empty(4, dt)  # constants in dt: a Python float would promote the loops to float64
         cst[0] = 1.0 / sigma_color
         cst[1] = cap
@@ -342,7 +322,7 @@ def _affinity_kernel(image, offs, sigma_spatial, sigma_color, cap, out):
                     vals[i] = _exp(spatial - min(d2[i] * inv_sc, cp))
                 for i in range(n, w):
                     vals[i] = zero
-                _store_weights(out[ch_out, y], vals, bits, tmp)
+                _store_weights(out[ch_out, y], vals)
 
 
 def _block_span(k, y0, y1, h, w, dys, dxs, aat, cut):
@@ -443,11 +423,11 @@ def _totals_kernel(aff, ach, aat, dys, dxs, rows_per_block, out):
 
 
 def _ray_step(kinv, dx, dy, step):
-    """``K^-1 (dx, dy, 0)`` rounded to the dtype of ``step`` (a 3-buffer): the loops stay in it."""
+    """``K^-1 (dx, dy, 0)``'s x and y rounded to the dtype of ``step`` (a 2-buffer): the loops stay
+    in it. Its z is 0: the kernels take ``K^-1``'s last row as (0, 0, 1) (:func:`unit_rz`)."""
     step[0] = kinv[0, 0] * dx + kinv[0, 1] * dy
     step[1] = kinv[1, 0] * dx + kinv[1, 1] * dy
-    step[2] = kinv[2, 0] * dx + kinv[2, 1] * dy
-    return step[0], step[1], step[2]
+    return step[0], step[1]
 
 
 def _plane_test(nx, ny, nz, rx, ry, sx, sy, lim, d_j, r_min, r_max, minus_one, zero):
@@ -619,7 +599,7 @@ def _d_kernel(
             fb_num = np.zeros(n, dt)
             fb_den = np.zeros(n, dt)
             fb_vouch = np.zeros(n, dt)
-            step = np.empty(3, dt)
+            step = np.empty(2, dt)
             n_holes = 0
             for y in range(y0, y1):
                 o = (y - y0) * w
@@ -656,7 +636,7 @@ def _d_kernel(
                     continue  # no pixel of the block has this neighbour: weight 0 in every sum
                 dx = dxs[k]
                 # ray of j as r_i + K^-1 (dx, dy, 0), like the reference (its z step is 0: unit_rz)
-                sx, sy, _ = _ray_step(kinv, dx, dys[k], step)
+                sx, sy = _ray_step(kinv, dx, dys[k], step)
                 # 0-based 1-D slices: numba's negative-index wrap-around test on a signed index is a
                 # branch per load that kept LLVM from vectorising (4.7x, measured)
                 A = AF[ach[k], ga + lo : ga + hi]  # weights: _weight(A[i]) (bfloat16 or float)
@@ -734,8 +714,9 @@ def _d_kernel(
                 VOr = vouch[o : o + w]
                 TOr = TF[y * w : y * w + w]
                 # the block's rows wait in the chunk's buffers until no block reads them any more
-                OD = held_d[t, _held(y, Y0, reach, L)]
-                OCD = held_c[t, _held(y, Y0, reach, L)]
+                slot = _held(y, Y0, reach, L)
+                OD = held_d[t, slot]
+                OCD = held_c[t, slot]
                 for x in range(w):
                     d_i = DR[x]
                     nm = NUMr[x]
@@ -939,7 +920,7 @@ def _n_kernel(
         t2 = np.zeros(n, dt)
         szz = np.zeros(n, dt)
         sw = np.zeros(n, dt)
-        step = np.empty(3, dt)
+        step = np.empty(2, dt)
         for y in range(y0, y1):
             o = (y - y0) * w
             DR = depth[y]
@@ -959,7 +940,7 @@ def _n_kernel(
         k = 0
         while k < nk:
             x0, x1, g, ga = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
-            sx, sy, _ = _ray_step(kinv, dxs[k], dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0), z 0
+            sx, sy = _ray_step(kinv, dxs[k], dys[k], step)  # r_j - r_i = K^-1 (dx, dy, 0)
             # a neighbour and the opposite one (the next in the table) in one pass where both
             # exist: the pixel's own values and the 8 sums are loaded and stored once for two (the
             # loop is bound by its loads and stores); the same sums in the same order as two passes
@@ -971,7 +952,7 @@ def _n_kernel(
             if k < nk and dys[k] == -dys[k - 1] and dxs[k] == -dxs[k - 1]:
                 x02, x12, g2, ga2 = _block_span(k, y0, y1, h, w, dys, dxs, aat, cut)
                 if x12 > x02 and min(x1, x12) > max(x0, x02):
-                    tx, ty, _ = _ray_step(kinv, dxs[k], dys[k], step)
+                    tx, ty = _ray_step(kinv, dxs[k], dys[k], step)
                     nb2 = (ach[k], ga2, g2, tx, ty, fdt * tx, fdt * ty)
                     k += 1
                     lo = max(x0, x02)

@@ -417,15 +417,6 @@ def solve_torch(
     if fused and fast.finish_numba(d, cd, cn):  # the kernels' own buffers, no gradient: in place
         return SolveResult(depth=d, normal=n, confidence=cd, confidence_normal=cn, levels=n_levels)
     filled = d > 0
-    if fused:
-        empty = ~filled
-        return SolveResult(
-            depth=d.masked_fill_(empty, 0.0),
-            normal=n,
-            confidence=cd.masked_fill_(empty, 0.0).clamp_(0, 1),
-            confidence_normal=cn.masked_fill_(empty, 0.0).clamp_(0, 1),
-            levels=n_levels,
-        )
     return SolveResult(
         depth=torch.where(filled, d, torch.zeros_like(d)),
         normal=n,
