@@ -25,7 +25,9 @@ normals estimated, per stage: time and resident memory (``/proc/self/status`` Vm
 stage's start and its VmHWM peak, reset per stage through ``/proc/self/clear_refs``), over the
 process's baseline (inputs built, numba warmed on a 64x64 solve); a fresh process per case, best of
 ``--repeat`` fresh processes for time; timings as a ratio to the copy floor of the output maps
-measured in the same process. Plus the first call in a fresh process (cache warm, no warm-up), with
+measured in the same process; beside it the same solve once more in that process (best of the
+fresh processes: the first solve also first-touches its maps' fresh pages, as a `colmap` run's
+first view does and its later views do not). Plus the first call in a fresh process (cache warm, no warm-up), with
 scipy importable and hidden (numba imports it for its BLAS check; here it is only a test extra).
 ``--weights`` times a numba level (5 iterations, ``RUN_SOLVER``'s rules) with bfloat16 against float32
 affinity weights (``fast.BF16_AFFINITY``), alternating in one process, and states the pair ratios.
@@ -303,8 +305,18 @@ def child_whole(h: int, w: int, kind: str, stages: bool) -> dict:
     secs, cpu = time.perf_counter() - t, time.process_time() - cpu
     peak = max(meter.peak, _status_mb("VmHWM") - base)
     meter.unwrap()
+    levels, coverage = res.levels, float((res.depth > 0).float().mean())
+    again = None
+    if not stages:
+        # the same solve once more in this process (as each view after the first of a `colmap` run):
+        # the first one also pays for first touching its ~200 MB of fresh pages
+        del res
+        _trim()
+        t = time.perf_counter()
+        solve(depth, None, image, K, conf)
+        again = time.perf_counter() - t
     return {"size": f"{w}x{h}", "kind": kind, "seconds": secs, "cpu_s": cpu, "peak_mb": peak, "floor_s": floor,
-            "levels": res.levels, "coverage": float((res.depth > 0).float().mean()),
+            "again_s": again, "levels": levels, "coverage": coverage,
             "stages": list(meter.rows.values()), "stages_s": sum(r["s"] for r in meter.rows.values())}
 
 
@@ -346,8 +358,9 @@ def whole_report(cases: list[str], repeat: int) -> None:
                ("640x480", "dense"): (None, 50)}
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f} at start; best of {repeat} fresh processes")
     print()
-    print("| input | levels | time s (target) | CPU s (2 threads) | x copy floor of outputs | peak MB over baseline (target) |")
-    print("|---|---|---|---|---|---|")
+    print("| input | levels | time s (target) | CPU s (2 threads) | x copy floor of outputs | peak MB over baseline (target) "
+          "| again in that process s |")
+    print("|---|---|---|---|---|---|---|")
     staged = []
     for case in cases:
         size, kind = case.split(":")
@@ -358,8 +371,9 @@ def whole_report(cases: list[str], repeat: int) -> None:
         tm = f" (≤ {mb})" if mb else ""
         peak = min(r["peak_mb"] for r in runs)
         cpu = min(r["cpu_s"] for r in runs)
+        again = min(r["again_s"] for r in runs)
         print(f"| {size} {kind} | {best['levels']} | {best['seconds']:.2f}{tt} | {cpu:.2f} | {best['seconds'] / best['floor_s']:.0f} "
-              f"| {peak:.0f}{tm} |")
+              f"| {peak:.0f}{tm} | {again:.2f} |")
         staged.append(_run_child(["--child-whole", size, "--kind", kind, "--stages"]))
     for r in staged:
         print()

@@ -50,13 +50,15 @@ the bytes (each weight widened by a bitcast where the inner loop reads it). A le
 kernels the maps it owns (``own=True``: no copies in, a batch of one shares the kernels' buffers
 out), the upsampling kernel applies ``take_prior`` in place (``merge``), and freed heap pages go
 back to the OS between stages (:func:`release_free_memory`): 196 MB over the inputs for the whole
-default solve at 2048x2048 (260 with float32 weights; ``benchmarks/README.md``).
+default solve at 2048x2048 (260 with float32 weights; ``benchmarks/README.md``). The large maps ask
+Linux for 2 MB pages before they are first written (:func:`huge_pages`).
 """
 
 from __future__ import annotations
 
 import math
 import os
+import sys
 import threading
 import warnings
 from collections.abc import Sequence
@@ -1541,7 +1543,7 @@ def compact_affinity(
     offs = np.array([int(o) for o in offsets], np.int64)
     if bf16 is None:
         bf16 = BF16_AFFINITY and np.dtype(dtype) == np.float32
-    out = np.empty((2 * len(offs),) + image.shape[1:], dtype=np.uint16 if bf16 else dtype)
+    out = _new_map((2 * len(offs),) + image.shape[1:], np.uint16 if bf16 else dtype)
     with _LAUNCH:
         _affinity_nb(image, offs, float(sigma_spatial), float(sigma_color), float(max_color_exponent), out)
     return out
@@ -1591,7 +1593,7 @@ def affinity_totals(
 ) -> np.ndarray:
     """Each pixel's sum of neighbour weights for the D- and N-kernels (:func:`_totals_kernel`):
     ``aff`` as they take it, ``rows`` their rows per block; ``(H, W)`` in ``dtype``."""
-    out = np.empty(shape, dtype)
+    out = _new_map(shape, dtype)
     with _LAUNCH:
         _totals_nb(aff, ch, at_j, dys, dxs, rows, out)
     return out
@@ -1651,9 +1653,9 @@ def normals_from_depth_numba(
         wt = _item(weight[:, 0], i, np_dtype)
         if np.any(wt[d <= 0]):  # a weight where there is no depth (solve's inputs never have one)
             wt = np.where(d > 0, wt, 0).astype(np_dtype)
-        n = np.zeros((3,) + d.shape, np_dtype)
+        n = _new_map((3,) + d.shape, np_dtype, zero=True)
         n[2] = -1.0  # the fallback where the fit is singular
-        sup = np.zeros_like(d)
+        sup = _new_map(d.shape, d.dtype, zero=True)
         kinv = kinv_t[i].detach().cpu().numpy()
         _require_unit_rz(kinv)
         with _LAUNCH:
@@ -1900,10 +1902,10 @@ def upsample_prior_numba(
     hf, wf = image_f.shape[-2:]
     outs = [
         (
-            np.empty((hf, wf), np_dtype),
-            np.empty((3, hf, wf), np_dtype),
-            np.empty((hf, wf), np_dtype),
-            np.empty((hf, wf), np_dtype),
+            _new_map((hf, wf), np_dtype),
+            _new_map((3, hf, wf), np_dtype),
+            _new_map((hf, wf), np_dtype),
+            _new_map((hf, wf), np_dtype),
         )
         for _ in range(depth_c.shape[0])
     ]
@@ -1970,11 +1972,11 @@ def downsample_numba(
         img = arr(image)
         nshape, cshape = ((3, h2, w2), (h2, w2)) if normals else ((3, 1, 1), (1, 1))
         o = (
-            np.empty((h2, w2), np_dtype),
-            np.empty(nshape, np_dtype),
-            np.empty((h2, w2), np_dtype),
-            np.empty(cshape, np_dtype),
-            np.empty((img.shape[0], h2, w2), np_dtype),
+            _new_map((h2, w2), np_dtype),
+            _new_map(nshape, np_dtype),
+            _new_map((h2, w2), np_dtype),
+            _new_map(cshape, np_dtype),
+            _new_map((img.shape[0], h2, w2), np_dtype),
         )
         if normals:
             assert normal is not None and conf_n is not None
@@ -2020,6 +2022,8 @@ def clean_numba(depth: Tensor, conf: Tensor) -> tuple[Tensor, Tensor] | None:
     if src_d is None or src_c is None:
         return None
     out_d, out_c = torch.empty_like(d), torch.empty_like(c)
+    huge_pages(out_d.numpy())
+    huge_pages(out_c.numpy())
     with _LAUNCH:
         _clean_nb(src_d, src_c, CONF_EPS, _row_view(out_d), _row_view(out_c))
     return out_d, out_c
@@ -2064,6 +2068,56 @@ def release_free_memory() -> None:
     """
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)
+
+
+#: Linux's ``MADV_HUGEPAGE`` and the transparent huge page size on x86-64 / arm64
+_MADV_HUGEPAGE = 14
+HUGE_PAGE = 2 << 20
+
+
+def _load_madvise() -> Any:
+    import ctypes
+    import ctypes.util
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).madvise
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_MADVISE = _load_madvise()
+
+
+def huge_pages(a: np.ndarray) -> np.ndarray:
+    """``a`` itself, with the whole 2 MB pages inside its buffer advised to transparent huge pages
+    (``madvise(MADV_HUGEPAGE)``; a no-op off Linux, for buffers under two such pages, or where the
+    kernel refuses). Call it on a new map before it is first written.
+
+    Linux's default THP mode ("madvise") backs only ranges that ask with 2 MB pages. For the maps the
+    kernels stream through, 4 KB pages cost a page fault each on first touch (a 4 MP solve's
+    ~200 MB: ~50 000 faults) and leave the L2 cache's page colouring to chance, so the same D-step
+    ran 34 or 42 ms from process to process (measured, captured 2048x2048 arguments; 34-36 ms in 2 MB
+    pages). Only pages wholly inside ``a`` are advised: no memory outside it is committed.
+    """
+    if _MADVISE is None or a.nbytes < 2 * HUGE_PAGE:
+        return a
+    addr = a.ctypes.data
+    start = -(-addr // HUGE_PAGE) * HUGE_PAGE
+    end = (addr + a.nbytes) // HUGE_PAGE * HUGE_PAGE
+    if end > start:
+        _MADVISE(start, end - start, _MADV_HUGEPAGE)  # a hint: its result does not matter
+    return a
+
+
+def _new_map(shape: tuple, dtype: Any, zero: bool = False) -> np.ndarray:
+    """``np.empty`` (``np.zeros`` with ``zero``: calloc's fresh pages, untouched) in huge pages where
+    they apply (:func:`huge_pages`)."""
+    return huge_pages(np.zeros(shape, dtype) if zero else np.empty(shape, dtype))
 
 
 def numba_available() -> bool:
