@@ -2070,7 +2070,7 @@ def release_free_memory() -> None:
         _MALLOC_TRIM(0)
 
 
-#: Linux's ``MADV_HUGEPAGE`` and the transparent huge page size on x86-64 / arm64
+#: Linux's ``MADV_HUGEPAGE``, and the transparent huge page size with 4 KB base pages (x86-64, most arm64)
 _MADV_HUGEPAGE = 14
 HUGE_PAGE = 2 << 20
 
