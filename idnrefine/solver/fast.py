@@ -2045,17 +2045,18 @@ def finish_numba(depth: Tensor, conf_d: Tensor, conf_n: Tensor) -> bool:
     return True
 
 
-def _load_trim() -> Any:
+def _libc(name: str) -> Any:
+    """The C library's function ``name`` through ctypes, or None (no such library or function)."""
     import ctypes
     import ctypes.util
 
     try:
-        return ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6").malloc_trim
-    except (OSError, AttributeError):  # not glibc: nothing to do
+        return getattr(ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6"), name)
+    except (OSError, AttributeError):  # not glibc / not this platform: nothing to do
         return None
 
 
-_MALLOC_TRIM = _load_trim()
+_MALLOC_TRIM = _libc("malloc_trim")
 
 
 def release_free_memory() -> None:
@@ -2076,17 +2077,13 @@ HUGE_PAGE = 2 << 20
 
 
 def _load_madvise() -> Any:
+    """Linux's ``madvise(addr, length, advice)`` with its argument types, or None elsewhere."""
     import ctypes
-    import ctypes.util
 
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        fn = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True).madvise
-    except (OSError, AttributeError):
-        return None
-    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
-    fn.restype = ctypes.c_int
+    fn = _libc("madvise") if sys.platform.startswith("linux") else None
+    if fn is not None:
+        fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+        fn.restype = ctypes.c_int
     return fn
 
 
