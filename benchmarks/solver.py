@@ -6,6 +6,7 @@ Usage::
     python benchmarks/solver.py --large [--large-size 6000x4000] [--max-memory 4e9]
     python benchmarks/solver.py --whole [--whole-cases 640x480:dense,2048x2048:dense,2048x2048:sparse] [--repeat 3]
     python benchmarks/solver.py --weights [--sizes 2048x2048]
+    python benchmarks/solver.py --fit [--fit-cases 2048x2048:0.005,1024x1024:0.02,...]
 
 Each (size, implementation) runs in its own process so that peak memory (max RSS minus the
 process's RSS once inputs exist and the kernels are loaded, on CPU; the CUDA allocator's peak on
@@ -31,6 +32,9 @@ first view does and its later views do not). Plus the first call in a fresh proc
 scipy importable and hidden (numba imports it for its BLAS check; here it is only a test extra).
 ``--weights`` times a numba level (5 iterations, ``RUN_SOLVER``'s rules) with bfloat16 against float32
 affinity weights (``fast.BF16_AFFINITY``), alternating in one process, and states the pair ratios.
+``--fit`` times the plane fit of a level with a share of its pixels with depth (sparse points), pixel
+by pixel (``fast._fit_at_kernel``) against the span kernel (``fast._n_kernel``, fit mode), alternated
+in one process on the same affinity, and checks that both give the same bytes.
 ``--large`` solves one 24-megapixel view with ``solver.tiling.solve_tiled`` under a memory cap.
 """
 
@@ -468,6 +472,68 @@ def weights_ratio(h: int, w: int, pairs: int = 6, iterations: int = 5) -> None:
     print(f"| {w}x{h} | float32 | {np.median(b):.1f} | {mb[False]:.0f} | {built[False]:.3f} | |")
 
 
+def fit_ratio(cases: list[str], pairs: int = 9) -> None:
+    """The plane fit's kernel pixel by pixel against over spans, alternated in one process, per
+    ``SIZE:SHARE`` case (SHARE of the pixels with depth, uniformly at random)."""
+    import statistics
+
+    import numpy as np
+    import torch
+
+    from idnrefine.solver import fast
+
+    offs = (1, 3, 5, 10)
+    print(f"2 cores, load average {os.getloadavg()[0]:.1f} at start; median of {pairs} pairs")
+    print("| level | share with depth | spans ms | pixel by pixel ms | ratio (median, quartiles) | same bytes |")
+    print("|---|---|---|---|---|---|")
+    for case in cases:
+        size, share = case.split(":")
+        w, h = map(int, size.split("x"))
+        depth, _, image, K, conf, _ = _scene(h, w, "cpu")
+        keep = torch.rand(depth.shape, generator=torch.Generator().manual_seed(1)) < float(share)
+        d = (depth * keep)[0, 0].numpy().copy()
+        c = (conf * keep)[0, 0].numpy().copy()
+        aff = fast.compact_affinity(image[0].numpy(), offs, 5.0, 50.0)
+        dys, dxs, ch, at_j = fast.neighbour_table(offs, compact=True)
+        rows = fast.block_rows(w)
+        tot = fast.affinity_totals(aff, ch, at_j, dys, dxs, rows, d.shape, np.float32)
+        kinv = torch.linalg.inv(K[0].double()).numpy()
+        f = float(torch.sqrt(K[0, 0, 0] * K[0, 1, 1]))
+        lim, rel, spread = fast.SLOPE_LIMIT, fast.REL_EPS, fast.FIT_SPREAD
+
+        def spans(n, s):
+            fast._n_nb(d, c, n, s, n, s, aff, ch, at_j, tot, dys, dxs, kinv, f, 0.0, 1.0, lim, rel, spread,
+                       fast.CONF_EPS, True, rows)
+
+        def at(n, s):
+            fast._fit_at_nb(d, c, n, s, aff, ch, at_j, tot, dys, dxs, kinv, f, lim, rel, spread)
+
+        def fresh():  # as normals_from_depth_numba gives them (the fallback normal, zero support), touched
+            n = np.zeros((3, h, w), np.float32)  # before the clock: their pages' first faults are the same for both
+            n[:2] = 0.0
+            n[2] = -1.0
+            s = np.zeros((h, w), np.float32)
+            s[:] = 0.0
+            return n, s
+
+        outs = []
+        for fn in (spans, at):
+            n, s = fresh()
+            fn(n, s)
+            outs.append(n.tobytes() + s.tobytes())
+        t: dict[str, list[float]] = {"spans": [], "at": []}
+        for p in range(pairs):
+            for name in ("spans", "at") if p % 2 == 0 else ("at", "spans"):
+                n, s = fresh()
+                t0 = time.perf_counter()
+                (spans if name == "spans" else at)(n, s)
+                t[name].append(time.perf_counter() - t0)
+        r = np.array(t["at"]) / np.array(t["spans"])
+        q1, q3 = np.percentile(r, [25, 75])
+        print(f"| {w}x{h} | {100 * float(share):.1f} % | {1e3 * statistics.median(t['spans']):.1f} | "
+              f"{1e3 * statistics.median(t['at']):.1f} | {np.median(r):.3f} ({q1:.3f}-{q3:.3f}) | {outs[0] == outs[1]} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda" if _cuda() else "cpu")
@@ -484,6 +550,9 @@ def main() -> None:
     ap.add_argument("--whole-cases", default="640x480:dense,2048x2048:dense,2048x2048:sparse")
     ap.add_argument("--repeat", type=int, default=3, help="fresh processes per --whole case (best time)")
     ap.add_argument("--weights", action="store_true", help="only bfloat16 vs float32 affinity weights, per --sizes")
+    ap.add_argument("--fit", action="store_true", help="only the plane fit pixel by pixel vs over spans, per --fit-cases")
+    ap.add_argument("--fit-cases", default="2048x2048:0.005,2048x2048:0.02,2048x2048:0.05,1024x1024:0.02,1024x1024:0.05,"
+                    "1024x1024:0.1,512x512:0.05,512x512:0.1,512x512:0.2,256x256:0.1,256x256:0.3")
     ap.add_argument("--child-whole", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-first", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--kind", default="dense", help=argparse.SUPPRESS)
@@ -512,6 +581,9 @@ def main() -> None:
         return
     if args.whole:
         whole_report(args.whole_cases.split(","), args.repeat)
+        return
+    if args.fit:
+        fit_ratio(args.fit_cases.split(","))
         return
     if args.weights:
         print("| size | weights | ms / iteration (median) | affinity MB | affinity built s | time ratio bf16 / f32 per pair |")

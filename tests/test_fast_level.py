@@ -334,6 +334,51 @@ def test_row_blocks_equal_rows_bit_for_bit(size, dtype, monkeypatch):
             assert torch.equal(x, y) and torch.equal(x, z)
 
 
+@pytest.mark.parametrize("size,keep", [((70, 90), 0.03), ((70, 90), 0.6), ((23, 7), 0.5), ((9, 41), 1.0), ((1, 30), 1.0)])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("block_pixels", [1, 10**9])
+def test_plane_fit_pixel_by_pixel_equals_the_span_kernel_bit_for_bit(size, keep, dtype, block_pixels, monkeypatch):
+    """The plane fit of a sparse level visits only its pixels with depth (``fast._fit_at_kernel``):
+    its normals and support must be the span kernel's bit for bit, with the neighbours summed in
+    the table's order, those outside the image left out (the spans add them at weight 0), up /
+    left weights read at the neighbour; general K, weights 0 at some pixels with depth, widths
+    below the largest offset, single-row blocks (the spans cut to their row) and float32 /
+    bfloat16 weights."""
+    h, w = size
+    rng = np.random.default_rng(h * w + int(100 * keep))
+    image, K, d, _, _, _ = _realish(3)
+    sl = (slice(0, h), slice(0, w))
+    d = d[sl] * (rng.random((h, w)) < keep)
+    wt = rng.uniform(0, 1, (h, w)) * (d > 0) * (rng.random((h, w)) > 0.1)
+    d, _, cd, _, img, Kt = _batch([(image[sl], K, d, np.zeros((h, w, 3)), wt, wt)], dtype)
+    monkeypatch.setattr(fast, "BLOCK_PIXELS", block_pixels)
+    for bf16 in (True, False):
+        monkeypatch.setattr(fast, "BF16_AFFINITY", bf16)
+        spans = fast.normals_from_depth_numba(d, cd, img, Kt, LEVEL["offsets"], 5.0, 50.0, per_pixel=False)[:2]
+        at = fast.normals_from_depth_numba(d, cd, img, Kt, LEVEL["offsets"], 5.0, 50.0, per_pixel=True)[:2]
+        for x, y in zip(spans, at):  # bytes: -0 and +0 apart
+            assert torch.equal(x.view(torch.uint8), y.view(torch.uint8))
+    if h * w > 100:  # the fit made (it falls back where it is singular)
+        assert (spans[1] > 0).any()
+
+
+def test_plane_fit_goes_pixel_by_pixel_only_where_few_pixels_have_depth(monkeypatch):
+    """``per_pixel=None`` takes ``fast._fit_at_kernel`` where at most ``FIT_AT_FRACTION`` of the
+    pixels have depth (per batch item), the span kernel elsewhere."""
+    calls = []
+    for name in ("_fit_at_nb", "_n_nb"):
+        kernel = getattr(fast, name)
+        monkeypatch.setattr(fast, name, lambda *a, k=kernel, n=name: (calls.append(n), k(*a))[1])
+    image, K, d, _, _, _ = _realish(3)
+    rng = np.random.default_rng(0)
+    sparse = d * (rng.random(d.shape) < 0.5 * fast.FIT_AT_FRACTION)
+    dense = d * (rng.random(d.shape) < 4 * fast.FIT_AT_FRACTION)
+    items = [(image, K, x, np.zeros(d.shape + (3,)), (x > 0) * 1.0, (x > 0) * 1.0) for x in (sparse, dense)]
+    dd, _, cd, _, img, Kt = _batch(items, torch.float32)
+    fast.normals_from_depth_numba(dd, cd, img, Kt, LEVEL["offsets"], 5.0, 50.0)
+    assert calls == ["_fit_at_nb", "_n_nb"]
+
+
 @pytest.mark.parametrize("size", [(9, 7), (23, 31), (40, 90)])
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
 def test_affinity_totals_are_each_pixels_weights_summed_in_table_order(size, dtype):

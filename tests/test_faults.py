@@ -580,13 +580,13 @@ def test_eval_writes_json_only_into_its_own_outputs(refined, demo_workspace, tmp
 def test_kernels_cached_reads_numbas_index(monkeypatch):
     from idnrefine.solver import fast
 
-    kernels = (fast._affinity_nb, fast._d_nb, fast._n_nb, fast._upsample_nb, fast._downsample_nb, fast._clean_nb,
-               fast._totals_nb, fast._finish_nb)
+    kernels = (fast._affinity_nb, fast._d_nb, fast._n_nb, fast._fit_at_nb, fast._upsample_nb, fast._downsample_nb,
+               fast._clean_nb, fast._totals_nb, fast._finish_nb)
     assert isinstance(fast.kernels_cached(), bool)
     for k in kernels:  # what numba's own index says, per kernel
         monkeypatch.setattr(k._cache._cache_file, "_load_index", lambda: {("sig",): "x.1.nbc"})
     assert fast.kernels_cached() is True
-    monkeypatch.setattr(kernels[3]._cache._cache_file, "_load_index", lambda: {})  # stale or absent
+    monkeypatch.setattr(kernels[4]._cache._cache_file, "_load_index", lambda: {})  # stale or absent
     assert fast.kernels_cached() is False
     monkeypatch.setenv("IDNREFINE_NO_NUMBA", "1")  # nothing to compile
     assert fast.kernels_cached() is True

@@ -23,6 +23,8 @@ visits a pixel's 16 neighbours once and keeps every sum in per-block row buffers
   a rerun must reproduce a run byte for byte. Float32 results agree with
   the float32 torch path to ~1e-5 (normals: a few ill-conditioned fits per image flip in either
   implementation, ``tests/test_fast_level.py``), float64 to rounding.
+  The plane fit of a sparse level (at most :data:`FIT_AT_FRACTION` of its pixels with depth) visits
+  only those pixels (:func:`_fit_at_kernel`), the span kernel's results bit for bit.
 * **CUDA**: Triton (:mod:`idnrefine.solver.fast_triton`), the same maths per pixel block, for the
   D- and N-steps; the pyramid's pooling and upsampling stay in torch on the GPU.
 
@@ -848,6 +850,50 @@ def _slopes_t(nx, ny, nz, limit, tiny, one):
     return min(max(nx * r, -limit), limit), min(max(ny * r, -limit), limit)
 
 
+def _fit_solve(m11, m12, m22, m1, m2, an0, an1, an2, prior, ci, valid, ux, uy, uz, n0, n1, n2,
+               zero, one, lim, tiny, rel, inf):  # fmt: skip
+    """The N-step's normalised 2x2 solve for one pixel (:func:`_n_kernel`'s epilogue, shared with
+    :func:`_fit_at_kernel`): from the plane-fit sums ``m..``, the prior normal ``an`` weighted by
+    ``prior`` and the fit by ``ci``; ``u`` the pixel's ray (``orient_to_camera``), ``n`` the normal
+    kept where the fit is singular; the constants (``rel`` = rel_eps, ``tiny`` = 1e-6) in the maps'
+    dtype, as scalars (read from an array in the loop, they would be reloaded after every store).
+    Returns the normal and whether it was fitted (``good``)."""
+    a_hat, b_hat = _slopes_t(an0, an1, an2, lim, tiny, one)
+    a11 = prior + ci * m11
+    a12 = ci * m12
+    a22 = prior + ci * m22
+    b1 = prior * a_hat + ci * m1
+    b2 = prior * b_hat + ci * m2
+    s = a11 + a22
+    good = valid & (s > zero) & (abs(s) < inf)
+    det = a11 * a22 - a12 * a12
+    # det of the trace-normalised system > rel_eps, without dividing by the trace first
+    good = good & (det > rel * s * s) & (abs(det) < inf)
+    rd = one / (det if good else one)
+    sa = min(max((a22 * b1 - a12 * b2) * rd, -lim), lim)
+    sb = min(max((a11 * b2 - a12 * b1) * rd, -lim), lim)
+    inv = one / math.sqrt(sa * sa + sb * sb + one)
+    flip = (sa * ux + sb * uy - uz) > zero  # orient_to_camera
+    inv = -inv if flip else inv
+    v0 = sa * inv if good else n0
+    v1 = sb * inv if good else n1
+    v2 = -inv if good else n2
+    return v0, v1, v2, good
+
+
+def _fit_quality(v0, v1, v2, m11, m12, m22, m1, m2, mzz, sw, tt, zero, one, two, lim, tiny, fsp):
+    """``plane_fit_quality`` of normal ``v`` against one pixel's plane-fit sums ``m..`` and the
+    neighbours' mean weight ``sw / tt`` (``tt`` the weights' total, :func:`_totals_kernel`):
+    returns ``(q, mean_j)``; constants as :func:`_fit_solve` (``fsp`` = fit_spread)."""
+    qa, qb = _slopes_t(v0, v1, v2, lim, tiny, one)
+    res = qa * qa * m11 + two * qa * qb * m12 + qb * qb * m22 - two * qa * m1 - two * qb * m2 + mzz
+    spread = m11 + m22
+    sfs = (spread if spread > zero else one) * fsp
+    q = sfs / (sfs + max(res, zero)) if spread > zero else zero  # 1 / (1 + res / sfs)
+    mean_j = sw / (tt if tt > zero else one) if tt > zero else zero
+    return q, mean_j
+
+
 def _n_kernel(
     depth,
     cd,
@@ -1012,33 +1058,11 @@ def _n_kernel(
                 ux = k00 * fx + c0
                 uy = k10 * fx + c1
                 uz = k20 * fx + c2
-                m11 = S11r[x]
-                m12 = S12r[x]
-                m22 = S22r[x]
-                m1 = T1r[x]
-                m2 = T2r[x]
-                a_hat, b_hat = _slopes_t(AN0[x], AN1[x], AN2[x], lim, tiny, one)
-                prior = alp * ANC[x]
                 ci = (one if fit else CDR[x]) if valid else zero
-                a11 = prior + ci * m11
-                a12 = ci * m12
-                a22 = prior + ci * m22
-                b1 = prior * a_hat + ci * m1
-                b2 = prior * b_hat + ci * m2
-                s = a11 + a22
-                good = valid & (s > zero) & (abs(s) < inf)
-                det = a11 * a22 - a12 * a12
-                # det of the trace-normalised system > rel_eps, without dividing by the trace first
-                good = good & (det > rel * s * s) & (abs(det) < inf)
-                rd = one / (det if good else one)
-                sa = min(max((a22 * b1 - a12 * b2) * rd, -lim), lim)
-                sb = min(max((a11 * b2 - a12 * b1) * rd, -lim), lim)
-                inv = one / math.sqrt(sa * sa + sb * sb + one)
-                flip = (sa * ux + sb * uy - uz) > zero  # orient_to_camera
-                inv = -inv if flip else inv
-                v0 = sa * inv if good else N0[x]
-                v1 = sb * inv if good else N1[x]
-                v2 = -inv if good else N2[x]
+                v0, v1, v2, good = _fit_solve(
+                    S11r[x], S12r[x], S22r[x], T1r[x], T2r[x], AN0[x], AN1[x], AN2[x], alp * ANC[x],
+                    ci, valid, ux, uy, uz, N0[x], N1[x], N2[x], zero, one, lim, tiny, rel, inf,
+                )  # fmt: skip
                 o0[x] = v0
                 o1[x] = v1
                 o2[x] = v2
@@ -1050,22 +1074,10 @@ def _n_kernel(
                 good = gd[x] > zero
                 ci = cis[x]
                 valid = DR[x] > zero
-                v0 = o0[x]
-                v1 = o1[x]
-                v2 = o2[x]
-                m11 = S11r[x]
-                m12 = S12r[x]
-                m22 = S22r[x]
-                m1 = T1r[x]
-                m2 = T2r[x]
-                mzz = SZZr[x]
-                qa, qb = _slopes_t(v0, v1, v2, lim, tiny, one)
-                res = qa * qa * m11 + two * qa * qb * m12 + qb * qb * m22 - two * qa * m1 - two * qb * m2 + mzz
-                spread = m11 + m22
-                sfs = (spread if spread > zero else one) * fsp
-                q = sfs / (sfs + max(res, zero)) if spread > zero else zero  # 1 / (1 + res / sfs)
-                tt = TOr[x]
-                mean_j = SWr[x] / (tt if tt > zero else one) if tt > zero else zero
+                q, mean_j = _fit_quality(
+                    o0[x], o1[x], o2[x], S11r[x], S12r[x], S22r[x], T1r[x], T2r[x], SZZr[x], SWr[x], TOr[x],
+                    zero, one, two, lim, tiny, fsp,
+                )  # fmt: skip
                 sup = dec * min(max(min(ci, mean_j) * q, zero), one)
                 c_i = CNR[x]
                 kept = max(c_i, max(sup, ceps)) if sup > zero else c_i
@@ -1075,6 +1087,125 @@ def _n_kernel(
             N1[:] = o1
             N2[:] = o2
             CNR[:] = oc
+
+
+def _fit_at_kernel(depth, cd, normal, sup, aff, ach, aat, tot, dys, dxs, kinv, focal, limit, rel_eps, fit_spread):
+    """:func:`_n_kernel`'s plane fit (``fit=True``, ``alpha`` 0) visiting only the pixels with depth,
+    one at a time: bit for bit its normals and support, for levels where few pixels have depth
+    (sparse points), whose fit the span loops computed at every pixel and discarded.
+
+    ``normal`` holds the fallback and ``sup`` zeros, as :func:`_n_kernel`'s callers give them; a
+    pixel without depth keeps both (the span kernel writes them back unchanged). Per pixel the
+    neighbours are added in the table's order, as the span passes add them (a pair pass adds the
+    first neighbour's terms first); a neighbour outside the image is left out, where the span
+    loops add its weight-0 terms: +0, which leaves every sum as it is (no sum is -0).
+    """
+    h, w = depth.shape
+    nk = dys.shape[0]
+    dt = depth.dtype
+    hw = h * w
+    DF = depth.reshape(hw)
+    CDF = cd.reshape(hw)
+    AF = aff.reshape(aff.shape[0], hw)
+    TF = tot.reshape(hw)
+    cst = np.empty(12, dt)  # constants in the maps' dtype, as _n_kernel's
+    cst[0] = 0.0
+    cst[1] = 1.0
+    cst[2] = 2.0
+    cst[3] = limit
+    cst[4] = 1e-6
+    cst[5] = rel_eps
+    cst[6] = fit_spread
+    cst[7] = math.inf
+    cst[8] = focal
+    zero, one, two, lim, tiny = cst[0], cst[1], cst[2], cst[3], cst[4]
+    rel, fsp, inf, fdt = cst[5], cst[6], cst[7], cst[8]
+    # per neighbour K^-1 (dx, dy, 0)'s x, y and f times them (_fit_terms), rounded as _n_kernel's
+    nb = np.empty((nk, 4), dt)
+    step = np.empty(2, dt)
+    for k in range(nk):
+        sx, sy = _ray_step(kinv, dxs[k], dys[k], step)
+        nb[k, 0] = sx
+        nb[k, 1] = sy
+        nb[k, 2] = fdt * sx
+        nb[k, 3] = fdt * sy
+    for y_ in prange(h):
+        y = np.int64(y_)  # prange's index may be unsigned (see _block)
+        # the row's pixels with depth, then neighbours outer and those pixels inner: the gathers of
+        # one neighbour for all of them are independent loads in flight together (one pixel's 16
+        # neighbours at a time waited on memory: 1.5-2x slower, measured)
+        m = 0
+        px = np.empty(w, np.int64)
+        for x in range(w):
+            if DF[y * w + x] > zero:
+                px[m] = x
+                m += 1
+        if m == 0:
+            continue
+        sums = np.zeros((7, m), dt)  # s11 s12 s22 t1 t2 szz sw
+        own = np.empty((3, m), dt)  # footprint scale and ray, rounded as _n_kernel's buffers
+        q0 = kinv[0, 1] * y + kinv[0, 2]
+        q1 = kinv[1, 1] * y + kinv[1, 2]
+        for p in range(m):
+            fx = np.float64(px[p])
+            own[0, p] = focal / np.float64(DF[y * w + px[p]])
+            own[1, p] = kinv[0, 0] * fx + q0
+            own[2, p] = kinv[1, 0] * fx + q1
+        for k in range(nk):
+            yj = y + dys[k]
+            if yj < 0 or yj >= h:
+                continue
+            dx = dxs[k]
+            c = ach[k]
+            sx, sy, gx, gy = nb[k, 0], nb[k, 1], nb[k, 2], nb[k, 3]
+            for p in range(m):
+                x = px[p]
+                xj = x + dx
+                if xj < 0 or xj >= w:
+                    continue
+                i = y * w + x
+                j = yj * w + xj
+                a = _weight(AF[c, j if aat[k] else i])
+                wk, dp, dq, dz = _fit_terms(a, DF[j], CDF[j], DF[i], own[0, p], own[1, p], own[2, p], sx, sy, gx, gy)
+                sums[0, p] = sums[0, p] + wk * dp * dp
+                sums[1, p] = sums[1, p] + wk * dp * dq
+                sums[2, p] = sums[2, p] + wk * dq * dq
+                sums[3, p] = sums[3, p] + wk * dp * dz
+                sums[4, p] = sums[4, p] + wk * dq * dz
+                sums[5, p] = sums[5, p] + wk * dz * dz
+                sums[6, p] = sums[6, p] + wk
+        # the 2x2 solve and the support as _n_kernel's epilogue, in the maps' dtype (its ray from
+        # the column as a float of that dtype, the row's terms rounded to it, as its constants)
+        row = np.empty(7, dt)
+        row[0] = kinv[0, 0]
+        row[1] = kinv[1, 0]
+        row[2] = kinv[2, 0]
+        row[3] = q0
+        row[4] = q1
+        row[5] = kinv[2, 1] * y + kinv[2, 2]
+        k00, k10, k20, c0, c1, c2 = row[0], row[1], row[2], row[3], row[4], row[5]
+        for p in range(m):
+            x = px[p]
+            row[6] = np.float64(x)
+            ux = k00 * row[6] + c0
+            uy = k10 * row[6] + c1
+            uz = k20 * row[6] + c2
+            s11, s12, s22, t1, t2 = sums[0, p], sums[1, p], sums[2, p], sums[3, p], sums[4, p]
+            szz, sw = sums[5, p], sums[6, p]
+            n0 = normal[0, y, x]
+            n1 = normal[1, y, x]
+            n2 = normal[2, y, x]
+            v0, v1, v2, good = _fit_solve(
+                s11, s12, s22, t1, t2, n0, n1, n2, zero * sup[y, x],
+                one, True, ux, uy, uz, n0, n1, n2, zero, one, lim, tiny, rel, inf,
+            )  # fmt: skip
+            q, mean_j = _fit_quality(
+                v0, v1, v2, s11, s12, s22, t1, t2, szz, sw, TF[y * w + x], zero, one, two, lim, tiny, fsp
+            )
+            normal[0, y, x] = v0
+            normal[1, y, x] = v1
+            normal[2, y, x] = v2
+            sup[y, x] = min(max(mean_j * q, zero), one) if good else zero
 
 
 def _upsample_kernel(
@@ -1440,10 +1571,13 @@ if HAVE_NUMBA:
     _write_back = njit(cache=True, inline="always", error_model="numpy")(_write_back)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
+    _fit_solve = njit(cache=True, inline="always", error_model="numpy")(_fit_solve)
+    _fit_quality = njit(cache=True, inline="always", error_model="numpy")(_fit_quality)
     _d_sums = njit(cache=True, inline="always", error_model="numpy")(_d_sums)
     _affinity_nb = jit_kernel(_affinity_kernel)
     _d_nb = jit_kernel(_d_kernel)
     _n_nb = jit_kernel(_n_kernel)
+    _fit_at_nb = jit_kernel(_fit_at_kernel)
     _upsample_nb = jit_kernel(_upsample_kernel)
     _downsample_nb = jit_kernel(_downsample_kernel)
     _clean_nb = jit_kernel(_clean_kernel)
@@ -1458,6 +1592,12 @@ if HAVE_NUMBA:
 #: against one row a span, 0.78-0.82x at 640x480 (12 rows), 0.92-0.96x at 2048x2048 (4 rows);
 #: 16384 (8 rows) no better there (0.96-0.97x)
 BLOCK_PIXELS = 8192
+
+#: the plane fit visits only the pixels with depth (:func:`_fit_at_kernel`, gathers per pixel)
+#: where at most this fraction of a level has depth, else every pixel over spans (:func:`_n_kernel`):
+#: the same values; the gathers cost as much as the spans near 10 % (256²-2048²), 0.6-0.7x at 5 %,
+#: 0.37x at 0.5 % (2048², ``python benchmarks/solver.py --fit``)
+FIT_AT_FRACTION = 0.05
 
 
 def unit_rz(kinv: np.ndarray) -> bool:
@@ -1630,11 +1770,15 @@ def normals_from_depth_numba(
     offsets: Sequence[int],
     sigma_spatial: float,
     sigma_color: float,
+    per_pixel: bool | None = None,
 ) -> tuple[Tensor, Tensor, CompactAffinity]:
     """``geometry.normals_from_depth(depth, K, weight, offsets, bilateral_affinity(image, ...))`` (CPU, no grad).
 
     Args:
         depth, weight: ``(B, 1, H, W)`` (depth 0 where missing); image ``(B, 3, H, W)``; K ``(B, 3, 3)``.
+        per_pixel: fit pixel by pixel (:func:`_fit_at_kernel`) or over spans (:func:`_n_kernel`),
+            the same values; ``None``: pixel by pixel where at most :data:`FIT_AT_FRACTION` of an
+            item's pixels have depth.
     Returns:
         normal ``(B, 3, H, W)``, support ``(B, 1, H, W)`` and the level's :class:`CompactAffinity`,
         which :func:`solve_level_numba` reuses.
@@ -1658,31 +1802,38 @@ def normals_from_depth_numba(
         sup = _new_map(d.shape, d.dtype, zero=True)
         kinv = kinv_t[i].detach().cpu().numpy()
         _require_unit_rz(kinv)
-        with _LAUNCH:
-            _n_nb(
-                d,
-                wt,
-                n,
-                sup,
-                n,
-                sup,
-                aff,
-                ch,
-                at_j,
-                tot,
-                dys,
-                dxs,
-                kinv,
-                float(focal[i]),
-                0.0,
-                1.0,
-                SLOPE_LIMIT,
-                REL_EPS,
-                FIT_SPREAD,
-                CONF_EPS,
-                True,
-                rows,
-            )
+        at = per_pixel if per_pixel is not None else np.count_nonzero(d > 0) <= FIT_AT_FRACTION * d.size
+        if at:
+            with _LAUNCH:
+                _fit_at_nb(
+                    d, wt, n, sup, aff, ch, at_j, tot, dys, dxs, kinv, float(focal[i]), SLOPE_LIMIT, REL_EPS, FIT_SPREAD
+                )
+        else:
+            with _LAUNCH:
+                _n_nb(
+                    d,
+                    wt,
+                    n,
+                    sup,
+                    n,
+                    sup,
+                    aff,
+                    ch,
+                    at_j,
+                    tot,
+                    dys,
+                    dxs,
+                    kinv,
+                    float(focal[i]),
+                    0.0,
+                    1.0,
+                    SLOPE_LIMIT,
+                    REL_EPS,
+                    FIT_SPREAD,
+                    CONF_EPS,
+                    True,
+                    rows,
+                )
         maps.append(aff)
         totals.append(tot)
         outs.append((n, sup))
@@ -2138,6 +2289,7 @@ def kernels_cached(kernels: tuple | None = None) -> bool:
         _affinity_nb,
         _d_nb,
         _n_nb,
+        _fit_at_nb,
         _upsample_nb,
         _downsample_nb,
         _clean_nb,
