@@ -1090,9 +1090,9 @@ def _n_kernel(
 
 
 def _fit_at_kernel(depth, cd, normal, sup, aff, ach, aat, tot, dys, dxs, kinv, focal, limit, rel_eps, fit_spread):
-    """:func:`_n_kernel`'s plane fit (``fit=True``, ``alpha`` 0) visiting only the pixels with depth,
-    one at a time: bit for bit its normals and support, for levels where few pixels have depth
-    (sparse points), whose fit the span loops computed at every pixel and discarded.
+    """:func:`_n_kernel`'s plane fit (``fit=True``, ``alpha`` 0) visiting only the pixels with depth:
+    bit for bit its normals and support, for levels where few pixels have depth (sparse points),
+    whose fit the span loops computed at every pixel and discarded.
 
     ``normal`` holds the fallback and ``sup`` zeros, as :func:`_n_kernel`'s callers give them; a
     pixel without depth keeps both (the span kernel writes them back unchanged). Per pixel the
@@ -1108,7 +1108,7 @@ def _fit_at_kernel(depth, cd, normal, sup, aff, ach, aat, tot, dys, dxs, kinv, f
     CDF = cd.reshape(hw)
     AF = aff.reshape(aff.shape[0], hw)
     TF = tot.reshape(hw)
-    cst = np.empty(12, dt)  # constants in the maps' dtype, as _n_kernel's
+    cst = np.empty(9, dt)  # constants in the maps' dtype, as _n_kernel's
     cst[0] = 0.0
     cst[1] = 1.0
     cst[2] = 2.0
@@ -1133,7 +1133,7 @@ def _fit_at_kernel(depth, cd, normal, sup, aff, ach, aat, tot, dys, dxs, kinv, f
         y = np.int64(y_)  # prange's index may be unsigned (see _block)
         # the row's pixels with depth, then neighbours outer and those pixels inner: the gathers of
         # one neighbour for all of them are independent loads in flight together (one pixel's 16
-        # neighbours at a time waited on memory: 1.5-2x slower, measured)
+        # neighbours at a time waited on memory: 2x slower at 5 % with depth, measured)
         m = 0
         px = np.empty(w, np.int64)
         for x in range(w):
@@ -1196,7 +1196,7 @@ def _fit_at_kernel(depth, cd, normal, sup, aff, ach, aat, tot, dys, dxs, kinv, f
             n1 = normal[1, y, x]
             n2 = normal[2, y, x]
             v0, v1, v2, good = _fit_solve(
-                s11, s12, s22, t1, t2, n0, n1, n2, zero * sup[y, x],
+                s11, s12, s22, t1, t2, n0, n1, n2, zero,  # the prior's weight: alpha 0 times sup's 0
                 one, True, ux, uy, uz, n0, n1, n2, zero, one, lim, tiny, rel, inf,
             )  # fmt: skip
             q, mean_j = _fit_quality(
