@@ -850,6 +850,26 @@ def _slopes_t(nx, ny, nz, limit, tiny, one):
     return min(max(nx * r, -limit), limit), min(max(ny * r, -limit), limit)
 
 
+def _n_constants(like, limit, alpha, decay, rel_eps, fit_spread, conf_eps, focal):
+    """The N-step's constants in the dtype of the maps ``like`` (a Python float would promote a
+    float32 loop to float64): 0, 1, 2, limit, 1e-6, alpha, decay, rel_eps, fit_spread, conf_eps,
+    inf at 0-10, focal at 17; 11-16 are the row's ray terms, which :func:`_n_kernel` sets per row."""
+    cst = np.empty(18, like.dtype)
+    cst[0] = 0.0
+    cst[1] = 1.0
+    cst[2] = 2.0
+    cst[3] = limit
+    cst[4] = 1e-6
+    cst[5] = alpha
+    cst[6] = decay
+    cst[7] = rel_eps
+    cst[8] = fit_spread
+    cst[9] = conf_eps
+    cst[10] = math.inf
+    cst[17] = focal
+    return cst
+
+
 def _fit_solve(m11, m12, m22, m1, m2, an0, an1, an2, prior, ci, valid, ux, uy, uz, n0, n1, n2,
                zero, one, lim, tiny, rel, inf):  # fmt: skip
     """The N-step's normalised 2x2 solve for one pixel (:func:`_n_kernel`'s epilogue, shared with
@@ -942,20 +962,7 @@ def _n_kernel(
     TF = tot.reshape(hw)  # the weights' sum per pixel (_totals_kernel)
     for b_ in prange(n_blocks):
         y0, y1, n, cut = _block(b_, nr_max, h, w)
-        # constants in the maps' dtype: a Python float would promote a float32 loop to float64
-        cst = np.empty(18, dt)
-        cst[0] = 0.0
-        cst[1] = 1.0
-        cst[2] = 2.0
-        cst[3] = limit
-        cst[4] = 1e-6
-        cst[5] = alpha
-        cst[6] = decay
-        cst[7] = rel_eps
-        cst[8] = fit_spread
-        cst[9] = conf_eps
-        cst[10] = math.inf
-        cst[17] = focal
+        cst = _n_constants(depth, limit, alpha, decay, rel_eps, fit_spread, conf_eps, focal)
         zero, one, two, lim, tiny, alp, dec = cst[0], cst[1], cst[2], cst[3], cst[4], cst[5], cst[6]
         rel, fsp, ceps, inf, fdt = cst[7], cst[8], cst[9], cst[10], cst[17]
         rx = np.empty(n, dt)
@@ -1108,18 +1115,9 @@ def _fit_at_kernel(depth, cd, normal, sup, aff, ach, aat, tot, dys, dxs, kinv, f
     CDF = cd.reshape(hw)
     AF = aff.reshape(aff.shape[0], hw)
     TF = tot.reshape(hw)
-    cst = np.empty(9, dt)  # constants in the maps' dtype, as _n_kernel's
-    cst[0] = 0.0
-    cst[1] = 1.0
-    cst[2] = 2.0
-    cst[3] = limit
-    cst[4] = 1e-6
-    cst[5] = rel_eps
-    cst[6] = fit_spread
-    cst[7] = math.inf
-    cst[8] = focal
+    cst = _n_constants(depth, limit, 0.0, 1.0, rel_eps, fit_spread, 0.0, focal)
     zero, one, two, lim, tiny = cst[0], cst[1], cst[2], cst[3], cst[4]
-    rel, fsp, inf, fdt = cst[5], cst[6], cst[7], cst[8]
+    rel, fsp, inf, fdt = cst[7], cst[8], cst[10], cst[17]
     # per neighbour K^-1 (dx, dy, 0)'s x, y and f times them (_fit_terms), rounded as _n_kernel's
     nb = np.empty((nk, 4), dt)
     step = np.empty(2, dt)
@@ -1571,6 +1569,7 @@ if HAVE_NUMBA:
     _write_back = njit(cache=True, inline="always", error_model="numpy")(_write_back)
     _ray_step = njit(cache=True, inline="always", error_model="numpy")(_ray_step)
     _plane_test = njit(cache=True, inline="always", error_model="numpy")(_plane_test)
+    _n_constants = njit(cache=True, inline="always", error_model="numpy")(_n_constants)
     _fit_solve = njit(cache=True, inline="always", error_model="numpy")(_fit_solve)
     _fit_quality = njit(cache=True, inline="always", error_model="numpy")(_fit_quality)
     _d_sums = njit(cache=True, inline="always", error_model="numpy")(_d_sums)
