@@ -7,6 +7,7 @@ Usage::
     python benchmarks/solver.py --whole [--whole-cases 640x480:dense,2048x2048:dense,2048x2048:sparse] [--repeat 3]
     python benchmarks/solver.py --weights [--sizes 2048x2048]
     python benchmarks/solver.py --fit [--fit-cases 2048x2048:0.005,1024x1024:0.02,...]
+    python benchmarks/solver.py --arith [--sizes 2048x2048]
 
 Each (size, implementation) runs in its own process so that peak memory (max RSS minus the
 process's RSS once inputs exist and the kernels are loaded, on CPU; the CUDA allocator's peak on
@@ -35,6 +36,12 @@ affinity weights (``fast.BF16_AFFINITY``), alternating in one process, and state
 ``--fit`` times the plane fit of a level with a share of its pixels with depth (sparse points), pixel
 by pixel (``fast._fit_at_kernel``) against the span kernel (``fast._n_kernel``, fit mode), alternated
 in one process on the same affinity, and checks that both give the same bytes.
+``--arith`` (issue 16's "kernel <= 2x the bandwidth floor") times a level's D- and N-step kernels on
+their arguments in a one-iteration solve, alternated in one process with their neighbour loops alone
+(``fast._d_sums``, ``fast._fit_pair``) repeated over one block's rows held in cache, and sets both
+against the copy floor and against what the loops' instructions (counted in their compiled loop)
+need at the core's documented peak rates and at the share of those rates a loop of independent
+multiplications gets on this machine.
 ``--large`` solves one 24-megapixel view with ``solver.tiling.solve_tiled`` under a memory cap.
 """
 
@@ -534,6 +541,268 @@ def fit_ratio(cases: list[str], pairs: int = 9) -> None:
               f"{1e3 * statistics.median(t['at']):.1f} | {np.median(r):.3f} ({q1:.3f}-{q3:.3f}) | {outs[0] == outs[1]} |")
 
 
+def _loop_kernels():
+    """The D- and N-steps' neighbour loops alone (``fast._d_sums``, the plane propagation's depth
+    mean, and ``fast._fit_pair``), each thread repeating them over one block's rows of its own: the
+    loops' instructions with their data in cache, no memory traffic but the first touch."""
+    import numba
+    import numpy as np
+    from numba import njit, prange
+
+    from idnrefine.solver import fast
+
+    def rows_of(s: int, seed: int):
+        np.random.seed(seed)
+        f32 = np.float32
+        a = np.random.randint(16000, 16256, (2, s)).astype(np.uint16)  # bfloat16 weights 0.1-1
+        d = (2.0 + 0.1 * np.random.random(s)).astype(f32)
+        n = [(v + 0.01 * np.random.random(s)).astype(f32) for v in (0.3, -0.2, -0.93)]
+        c = [(0.5 + 0.5 * np.random.random(s)).astype(f32) for _ in range(2)]
+        r = [(0.5 * np.random.random(s) - 0.25).astype(f32) for _ in range(2)]
+        return a, d, n, c, r
+
+    rows_of = njit(cache=False)(rows_of)
+
+    @njit(parallel=True, cache=False, error_model="numpy")
+    def d_loops(s, reps, threads, k):
+        acc = np.zeros(threads)
+        for t in prange(threads):
+            a, d, n, c, r = rows_of(s, t)
+            lim = np.full(s, -1e-3, np.float32)
+            num, den, vo = np.zeros(s, np.float32), np.zeros(s, np.float32), np.zeros(s, np.float32)
+            cs = (k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7])
+            rows = (a[0], d, n[0], n[1], n[2], c[0], c[1], r[0], r[1], lim, num, den, vo)
+            for _ in range(reps):
+                fast._d_sums(rows, cs, False, False)
+            acc[t] = num.sum() + den.sum() + vo.sum()
+        return acc
+
+    @njit(parallel=True, cache=False, error_model="numpy")
+    def n_loops(s, reps, threads, k):
+        acc = np.zeros(threads)
+        for t in prange(threads):
+            a, d, n, c, r = rows_of(s, t)
+            own = (d, (400.0 + c[1]).astype(np.float32), r[0], r[1])
+            # one allocation each, as the kernel's (rows of one array, 4 KB multiples apart, alias:
+            # a load waits on the store at the same address bits, 1.6-2x slower)
+            z = [np.zeros(s, np.float32) for _ in range(7)]
+            sums = (z[0], z[1], z[2], z[3], z[4], z[5], z[6])
+            nb = (0, 0, 0, k[0], k[1], k[2], k[3])
+            nb2 = (1, 0, 0, -k[0], -k[1], -k[2], -k[3])
+            for _ in range(reps):
+                fast._fit_pair(a, n[0], c[0], own, sums, 0, s, nb, nb2)
+            acc[t] = sum([v.sum() for v in z])
+        return acc
+
+    # the ray step, ratio bounds and constants as run-time values, as in the kernels (constants the
+    # compiler sees are reloaded from memory every iteration: 10 and 16 instructions more)
+    kd = np.array([1e-3, 5e-4, 0.1, 10.0, -1.0, 0.0, 1.0, 0.0], np.float32)
+    kn = np.array([1e-3, 5e-4, 0.4, 0.2], np.float32)
+    threads = numba.get_num_threads()
+    d_run = lambda s, reps: d_loops(s, reps, threads, kd)  # noqa: E731
+    n_run = lambda s, reps: n_loops(s, reps, threads, kn)  # noqa: E731
+    return d_run, n_run, threads, (d_loops, n_loops)
+
+
+def _vector_loop(kernel) -> dict[str, int]:
+    """Instruction counts of ``kernel``'s innermost vector loop (its shortest backward-jump loop
+    with 5 or more 8-lane multiplications), read from its x86 assembly; {} where none is found."""
+    import re
+
+    try:
+        lines = next(iter(kernel.inspect_asm().values())).splitlines()
+    except Exception:
+        return {}
+    labels = {m.group(1): i for i, ln in enumerate(lines) if (m := re.match(r"^\s*(\.?[\w$.]+):", ln))}
+    best: list[str] | None = None
+    for i, ln in enumerate(lines):
+        m = re.match(r"\s*j\w+\s+(\.?[\w$.]+)\s*$", ln)
+        if not m or labels.get(m.group(1), i) >= i:
+            continue
+        body = [x.strip() for x in lines[labels[m.group(1)] + 1 : i + 1]]
+        body = [x for x in body if x and not x.startswith((".", "#")) and not re.match(r"^\.?[\w$.]+:", x)]
+        if sum(x.startswith("vmulps") and "ymm" in x for x in body) >= 5 and (best is None or len(body) < len(best)):
+            best = body
+    if best is None:
+        return {}
+    ops = [x.split()[0] for x in best]
+    moves = ("vmovups", "vmovaps", "vmovdqu", "vbroadcastss", "movabsq", "movq")
+    # AT&T syntax: a memory operand "(...)" last is a store, elsewhere a load
+    stores = sum("(" in x and x.rstrip().endswith(")") and x.split()[0].startswith("vmov") for x in best)
+    loads = sum("(" in x for x in best) - stores
+    return {
+        "instructions": len(ops),
+        "loads": loads,
+        "stores": stores,
+        "vector_ops": sum(o.startswith("v") and not o.startswith(moves) for o in ops),
+        "mul": sum(o == "vmulps" for o in ops),
+        "add": sum(o in ("vaddps", "vsubps") for o in ops),
+        "div": sum(o == "vdivps" for o in ops),
+    }
+
+
+def _clock_ghz() -> float:
+    """Core clock from a dependent multiply-add chain in float64 (6 cycles an iteration where the
+    multiplication and the addition take 3 cycles each, as on AMD Zen 2-4; 8 on Intel since Skylake)."""
+    from numba import njit
+
+    @njit(cache=False)
+    def chain(n, x):
+        for _ in range(n):
+            x = x * 1.0000001 + 1e-9
+        return x
+
+    chain(10, 1.0)
+    n = 50_000_000
+    best = min(_timed(lambda: chain(n, 1.0)) for _ in range(5))
+    return 6 * n / best / 1e9
+
+
+def _mul_rate(ghz: float) -> float:
+    """8-lane float32 multiplications a thread retires per cycle in a loop of independent ones (both
+    threads busy; Zen 3's documented peak is 2): what this machine gives a loop with no memory traffic."""
+    import numba
+    import numpy as np
+    from numba import njit, prange
+
+    @njit(parallel=True, cache=False, error_model="numpy")
+    def products(a, b, o, reps, c):
+        c1, c2, c3, c4, c5, c6, c7, c8 = c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7]
+        for t in prange(a.shape[0]):
+            for _ in range(reps):
+                for i in range(a.shape[1]):
+                    x = a[t, i]
+                    y = b[t, i]
+                    o[t, 0, i] = ((x * c1) * (y * c2)) * ((x * c5) * (y * c6))
+                    o[t, 1, i] = ((x * c3) * (y * c4)) * ((x * c7) * (y * c8))
+
+    threads = numba.get_num_threads()
+    a = np.full((threads, 1024), 1.01, np.float32)
+    b = np.full((threads, 1024), 0.99, np.float32)
+    o = np.empty((threads, 2, 1024), np.float32)
+    c = np.linspace(0.9, 1.1, 8).astype(np.float32)
+    products(a, b, o, 1, c)
+    loop = _vector_loop(products)
+    if not loop or not loop["stores"]:
+        return float("nan")
+    reps = 50_000
+    best = min(_timed(lambda: products(a, b, o, reps, c)) for _ in range(3))
+    iterations = reps * a.shape[1] / (8 * loop["stores"] / 2)  # two 8-lane stores per 8 elements
+    return loop["mul"] * iterations / (best * ghz * 1e9)
+
+
+def _timed(fn) -> float:
+    t = time.perf_counter()
+    fn()
+    return time.perf_counter() - t
+
+
+def arith_report(h: int, w: int, pairs: int = 7) -> None:
+    """The D- and N-steps of one ``h`` x ``w`` level against the copy floor and against their own
+    neighbour loops with the data in cache, alternated in one process (issue 16's "kernel <= 2x the
+    bandwidth floor")."""
+    import statistics
+
+    import numpy as np
+
+    from idnrefine.solver import fast, solve
+
+    depth, normal, image, K, conf, _ = _scene(h, w, "cpu")
+    got: dict[str, tuple] = {}
+    od, on = fast._d_nb, fast._n_nb
+
+    def grab(name: str, fn):
+        def run(*a):
+            if a[0].shape == (h, w):
+                got[name] = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in a)
+            return fn(*a)
+
+        return run
+
+    fast._d_nb, fast._n_nb = grab("d", od), grab("n", on)  # the kernels' arguments of a one-iteration level
+    try:
+        solve(depth, normal, image, K, conf, iterations=1, levels=1)
+    finally:
+        fast._d_nb, fast._n_nb = od, on
+    dargs, nargs = list(got["d"]), list(got["n"])
+    n_nb = len(dargs[10])
+
+    def d_step() -> float:
+        a = list(dargs)
+        a[0], a[2] = a[0].copy(), a[2].copy()
+        a[4], a[5], a[20], a[21] = a[0], a[2], a[0], a[2]  # anchor "current", in place, as solve() runs it
+        return _timed(lambda: od(*a))
+
+    def n_step() -> float:
+        a = list(nargs)
+        a[2], a[3] = a[2].copy(), a[3].copy()
+        a[4], a[5] = a[2], a[3]
+        return _timed(lambda: on(*a))
+
+    d_loops, n_loops, threads, compiled = _loop_kernels()
+    # one block's span of each neighbour, as the kernels stream them, and a quarter of it (whose
+    # rows stay in L2 where a block's do not: 17 arrays of 8192 floats are 544 KB)
+    spans = (fast.BLOCK_PIXELS, fast.BLOCK_PIXELS // 4)
+
+    def loops(fn, span: int, per_call: int) -> float:
+        reps = max(1, n_nb * h * w // (threads * span * per_call))  # the pixel-neighbours of one step
+        return _timed(lambda: fn(span, reps))
+
+    d_loops(64, 1)
+    n_loops(64, 1)
+    d_step()
+    n_step()
+    t: dict[str, list[float]] = {}
+    for _ in range(pairs):
+        for key, run in [("D", d_step), ("N", n_step)] + [
+            (f"{name}l{span}", lambda fn=fn, span=span, k=k: loops(fn, span, k))
+            for span in spans
+            for name, fn, k in (("D", d_loops, 1), ("N", n_loops, 2))
+        ]:
+            t.setdefault(key, []).append(run())
+    ms = {k: 1e3 * statistics.median(v) for k, v in t.items()}
+    floor = 1e3 * bytes_per_iteration(h, w) / (bandwidth_gbs() * 1e9)
+    ghz = _clock_ghz()
+    rate = _mul_rate(ghz)
+    print(f"{w}x{h}, {n_nb} neighbours, {threads} threads, load average {os.getloadavg()[0]:.1f}; medians of {pairs} "
+          f"alternated rounds; copy floor {floor:.1f} ms ({bytes_per_iteration(h, w) / 2**20:.0f} MB an iteration); "
+          f"clock {ghz:.2f} GHz (multiply-add chain, 3-cycle latencies assumed); independent 8-lane "
+          f"multiplications {rate:.2f} a cycle per thread (Zen 3's peak: 2)")
+    print("| part of an iteration | ms | x copy floor |")
+    print("|---|---|---|")
+    parts = [("D-step (kernel)", ms["D"]), ("N-step (kernel)", ms["N"]), ("D + N", ms["D"] + ms["N"])]
+    for span in spans:
+        parts += [(f"D-step's neighbour loops alone, spans of {span} pixels in cache", ms[f"Dl{span}"]),
+                  (f"N-step's neighbour loops alone, spans of {span} pixels in cache", ms[f"Nl{span}"]),
+                  (f"both loops alone, spans of {span}", ms[f"Dl{span}"] + ms[f"Nl{span}"])]
+    for label, v in parts:
+        print(f"| {label} | {v:.1f} | {v / floor:.2f} |")
+    # what the loops' own instructions need at the core's peak rates: 8 pixels a vector iteration,
+    # one neighbour a D iteration, two an N iteration; Zen 3 dispatches 6 instructions a cycle, has
+    # 4 floating-point pipes (multiplications on 2 of them, additions on the other 2) and moves two
+    # 32-byte loads and one 32-byte store a cycle between its registers and L1
+    iters = {"D": n_nb * h * w / 8, "N": n_nb * h * w / 16}
+    per = {"D": "neighbour", "N": "two neighbours"}
+    bound = 0.0
+    for name, kern in zip("DN", compiled, strict=True):
+        c = _vector_loop(kern)
+        if not c:
+            print(f"| {name} loop's instructions | not found in the assembly | |")
+            continue
+        cycles = max(c["instructions"] / 6, c["vector_ops"] / 4, c["mul"] / 2, c["add"] / 2, c["loads"] / 2,
+                     c["stores"])
+        ms_bound = 1e3 * iters[name] * cycles / threads / (ghz * 1e9)
+        bound += ms_bound
+        print(f"| {name} loop at the core's peak rates ({c['instructions']} instructions, {c['vector_ops']} vector "
+              f"operations, {c['mul']} multiplications, {c['add']} additions, {c['div']} divisions, {c['loads']} "
+              f"loads, {c['stores']} stores per 8 pixels and {per[name]}) | {ms_bound:.1f} | {ms_bound / floor:.2f} |")
+    if bound:
+        print(f"| both loops at peak rates | {bound:.1f} | {bound / floor:.2f} |")
+        at_rate = bound * 2 / rate  # at the share of the peak this machine gave independent multiplications
+        print(f"| both loops at the share of those rates a loop of independent multiplications gets here "
+              f"({rate / 2:.0%}) | {at_rate:.1f} | {at_rate / floor:.2f} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--device", default="cuda" if _cuda() else "cpu")
@@ -553,6 +822,8 @@ def main() -> None:
     ap.add_argument("--fit", action="store_true", help="only the plane fit pixel by pixel vs over spans, per --fit-cases")
     ap.add_argument("--fit-cases", default="2048x2048:0.005,2048x2048:0.02,2048x2048:0.05,1024x1024:0.02,1024x1024:0.05,"
                     "1024x1024:0.1,512x512:0.05,512x512:0.1,512x512:0.2,256x256:0.1,256x256:0.3")
+    ap.add_argument("--arith", action="store_true",
+                    help="only the D- and N-steps against the copy floor and their own loops in cache, per --sizes")
     ap.add_argument("--child-whole", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--child-first", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--kind", default="dense", help=argparse.SUPPRESS)
@@ -584,6 +855,11 @@ def main() -> None:
         return
     if args.fit:
         fit_ratio(args.fit_cases.split(","))
+        return
+    if args.arith:
+        for size in args.sizes.split(","):
+            w, h = map(int, size.split("x"))
+            arith_report(h, w)
         return
     if args.weights:
         print("| size | weights | ms / iteration (median) | affinity MB | affinity built s | time ratio bf16 / f32 per pair |")
