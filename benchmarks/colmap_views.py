@@ -4,10 +4,12 @@ Usage::
 
     python benchmarks/colmap_views.py [--views 10,25,50] [--sizes 320x240,640x480,1280x960]
                                       [--size-views 10] [--workers 1,2] [--root /tmp/idn-views]
+                                      [--device cpu|cuda]
 
 The workspaces are the demo room (``idnrefine.demo``) rendered at the given size with the given
 number of views and written as a COLMAP workspace; the CLI runs on its SfM points
-(``--input sparse``: depth and confidence projected from the sparse model), CPU, so every second
+(``--input sparse``: depth and confidence projected from the sparse model), on ``--device`` (CPU by
+default; ``cuda`` for ``benchmarks/device_check.py``), so every second
 of a real run is in the figure: process start, reading, confidence, solver, writing maps and
 previews. Linearity: a least-squares line ``seconds = a + b * views`` (and per megapixel), with
 the largest relative deviation of a point from it.
@@ -40,12 +42,12 @@ def workspace(root: Path, views: int, w: int, h: int) -> Path:
     return ws
 
 
-def run(ws: Path, out: Path, workers: int) -> dict:
+def run(ws: Path, out: Path, workers: int, device: str = "cpu") -> dict:
     shutil.rmtree(out, ignore_errors=True)
     env = dict(os.environ, OMP_WAIT_POLICY="PASSIVE")
     t = time.perf_counter()
     subprocess.run([sys.executable, "-m", "idnrefine.cli", "colmap", str(ws), "-o", str(out), "--input", "sparse",
-                    "--device", "cpu", "--workers", str(workers)], check=True, cwd=ROOT, env=env,
+                    "--device", device, "--workers", str(workers)], check=True, cwd=ROOT, env=env,
                    capture_output=True)
     wall = time.perf_counter() - t
     s = json.loads((out / "summary.json").read_text())
@@ -74,6 +76,7 @@ def main() -> None:
     ap.add_argument("--size-views", type=int, default=10)
     ap.add_argument("--workers", default="1,2")
     ap.add_argument("--root", default="/tmp/idnrefine-bench-views")
+    ap.add_argument("--device", default="cpu", help="the CLI's --device (cpu, cuda)")
     args = ap.parse_args()
     root = Path(args.root)
     root.mkdir(parents=True, exist_ok=True)
@@ -83,13 +86,14 @@ def main() -> None:
     for nv in [int(x) for x in args.views.split(",")]:
         ws = workspace(root, nv, vw, vh)
         for wk in workers:
-            rows.append(("views", nv, vw, vh, wk, run(ws, root / "out", wk)))
+            rows.append(("views", nv, vw, vh, wk, run(ws, root / "out", wk, args.device)))
     for size in filter(None, args.sizes.split(",")):
         w, h = map(int, size.split("x"))
         ws = workspace(root, args.size_views, w, h)
         for wk in workers:
-            rows.append(("pixels", args.size_views, w, h, wk, run(ws, root / "out", wk)))
-    print(f"{os.cpu_count()} cores, CPU, --input sparse, 10 iterations per level")
+            rows.append(("pixels", args.size_views, w, h, wk, run(ws, root / "out", wk, args.device)))
+    print(f"{os.cpu_count()} cores, --device {args.device}, --input sparse, RUN_SOLVER (10 iterations a level, "
+          "3 at the finest)")
     print()
     print("| series | views | size | workers | wall (s) | s / view (wall) | confidence s/view | solve s/view | refine s/view |")
     print("|---|---|---|---|---|---|---|---|---|")
