@@ -81,7 +81,11 @@ class Report:
             try:
                 lines, data = fn()
             except Exception as e:  # a broken step must not lose the others' results
-                lines, data = [f"failed: {type(e).__name__}: {e}"], {"error": repr(e)}
+                err = getattr(e, "stderr", None)  # a subprocess's own words (CalledProcessError)
+                tail = err.decode(errors="replace") if isinstance(err, bytes) else (err or "")
+                tail = "\n".join(tail.strip().splitlines()[-15:])
+                lines = [f"failed: {type(e).__name__}: {e}"] + (["", "```", tail, "```"] if tail else [])
+                data = {"error": repr(e), "stderr_tail": tail}
             took = time.perf_counter() - t
             self.md += [f"## {name} ({took:.0f} s)", "", *lines, ""]
             self.data[name] = {"seconds": took, **(data if isinstance(data, dict) else {"value": data})}
