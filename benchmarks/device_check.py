@@ -25,7 +25,8 @@ Steps, in this order, each written to ``--out`` as soon as it ends (``device_che
    memory at 640x480 and 2048x2048, Triton and the torch reference (``benchmarks/solver.py``'s child);
 4. the whole default ``solve()`` at 2048x2048, dense and 0.5 % sparse (normals estimated): median
    time of 5 after 2 warm-up solves, peak GPU memory, levels;
-5. ``idnrefine colmap --device cuda`` on the demo's sparse workspaces at 640x480, 10 and 25 views:
+5. ``idnrefine colmap --device cuda`` on the demo's sparse workspaces at 640x480, 10 and 25 views (after a
+   2-view run that fills numba's cache with whatever CPU kernels the command calls):
    seconds per view as the slope (``benchmarks/colmap_views.py``).
 
 Targets (issue 16, H100): <= 0.25 ms an iteration at 2048x2048, <= 10 ms the whole solve; issue 6:
@@ -265,6 +266,9 @@ def colmap_views(device: str, quick: bool, root: Path) -> tuple[list[str], dict]
     views, (w, h) = ((3, 5), (160, 120)) if quick else ((10, 25), (640, 480))
     rows = ["| views | wall s | s / view | solve s / view | confidence s / view |", "|---|---|---|---|---|"]
     data = {}
+    # a first run compiles whatever numba kernels the CLI calls on the CPU into numba's cache, so that
+    # neither timed run pays for it (only the first would, and the slope would come out too low)
+    C.run(C.workspace(root, 2, w, h), root / "out", 1, device)
     for nv in views:
         ws = C.workspace(root, nv, w, h)
         r = C.run(ws, root / "out", 1, device)
