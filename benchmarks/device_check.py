@@ -18,9 +18,9 @@ Steps, in this order, each written to ``--out`` as soon as it ends (``device_che
 ``device_check.json``), each skipped once less than its estimate is left of ``--budget`` seconds:
 
 1. the device: GPU, driver, torch, triton;
-2. agreement: the Triton level against the torch reference on the test scenes of
-   ``tests/test_fast_level.py`` (4 option sets, 4 iterations; the tolerances of
-   ``tests/test_fast_triton.py``), and the ``auto`` backend of a whole ``solve()`` against ``torch``;
+2. agreement: the Triton level against the torch reference on the scenes and option sets of
+   ``tests/test_fast_triton.py`` (4 iterations), its differences measured as its tests bound them, and
+   the ``auto`` backend of a whole ``solve()`` against ``torch``;
 3. per iteration (the slope between 1 and 13 iterations of one level, normals given) and peak GPU
    memory at 640x480 and 2048x2048, Triton and the torch reference (``benchmarks/solver.py``'s child);
 4. the whole default ``solve()`` at 2048x2048, dense and 0.5 % sparse (normals estimated): median
@@ -130,59 +130,51 @@ def facts(device: str) -> tuple[list[str], dict]:
 
 
 def agreement(device: str, quick: bool) -> tuple[list[str], dict]:
-    """Max |triton - torch| per map over the test scenes and option sets (tolerance 1e-4)."""
+    """The largest differences of the Triton level from the torch reference on the scenes and option
+    sets of ``tests/test_fast_triton.py``, as its tests measure and bound them (``_diffs``, ``TOL``)."""
     import numpy as np
     import test_fast_level as T
+    import test_fast_triton as TT
     import torch
 
-    from idnrefine.demo.planes import four_planes
     from idnrefine.solver import fast_triton, solve
     from idnrefine.solver.solve import _solve_level
 
     if not (fast_triton.HAVE_TRITON and (device == "cuda" or os.environ.get("TRITON_INTERPRET") == "1")):
         return ["skipped: triton not importable here, or a CPU run without TRITON_INTERPRET=1"], {"skipped": True}
     torch.set_grad_enabled(False)
-    sets = [
-        ("current", "plane", "depth"),
-        ("initial", "plane", "depth"),
-        ("initial", "blend", "depth"),
-        ("initial", "blend", "inverse"),
+    scenes = ["noisy_planes", "realish"] if quick else list(T.SCENES)
+    rows = [
+        f"| scene | anchor, propagation, mean | largest difference: depth (relative) / normal / conf_d / conf_n "
+        f"| within {TT.TOL:g} |",
+        "|---|---|---|---|",
     ]
-    scenes = ["noisy_planes", "realish"] if quick else ["noisy_planes", "sparse", "realish"]
-    rows, worst = (
-        [
-            "| scene | anchor, propagation, mean | max abs diff depth / normal / conf_d / conf_n | within 1e-4 |",
-            "|---|---|---|---|",
-        ],
-        0.0,
-    )
+    worst = 0.0
     for scene in scenes:
         batch = T._batch([T.SCENES[scene]()], torch.float32)
         if quick:
             batch = tuple(x[..., :24, :28].contiguous() if x.dim() == 4 else x for x in batch)
         d, n, cd, cn, image, K = (x.to(device) for x in batch)
-        for anchor, prop, mean in sets:
+        for anchor, prop, mean in TT.OPTION_SETS:
             kw = dict(T.LEVEL, iterations=2 if quick else 4, anchor=anchor, propagation=prop, full_slope=0.5, mean=mean)
             ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
             out = _solve_level(d, n, cd, cn, image, K, backend="triton", **kw)
-            diffs = [float((a.double() - b.double()).abs().max()) for a, b in zip(ref, out, strict=True)]
+            diffs = T._diffs(ref, out)
             worst = max(worst, *diffs)
             rows.append(
                 f"| {scene} | {anchor}, {prop}, {mean} | {' / '.join(f'{x:.2e}' for x in diffs)} | "
-                f"{max(diffs) <= 1e-4} |"
+                f"{max(diffs) < TT.TOL} |"
             )
     size = 32 if quick else 256
-    image, K, depth, _, _ = four_planes(size, f=float(size))
-    keep = np.random.default_rng(0).random(depth.shape) < 0.02
-    args = (np.where(keep, depth, 0).astype(np.float32), None, image, K, keep.astype(np.float32))
-    whole = solve(*args, device=device, backend="torch"), solve(*args, device=device, backend="triton")
-    rel = float(np.nanmax(np.abs(whole[1].depth - whole[0].depth) / np.maximum(whole[0].depth, 1e-6)))
+    args = TT.auto_backend_case(size)
+    ref, out = solve(*args, device=device, backend="torch"), solve(*args, device=device, backend="triton")
+    rel = float(np.nanmax(np.abs(out.depth - ref.depth) / np.maximum(np.abs(ref.depth), 1e-12)))
     rows.append("")
     rows.append(
-        f"Whole `solve()` of four planes {size}x{size}, 2 % sparse, triton against torch: max relative "
-        f"depth difference {rel:.2e} (tolerance 1e-4: {rel <= 1e-4})."
+        f"Whole `solve()` of four planes {size}x{size}, 2 % sparse, triton against torch: largest relative "
+        f"depth difference {rel:.2e} (tolerance {TT.TOL:g}: {rel <= TT.TOL})."
     )
-    return rows, {"max_abs_diff_levels": worst, "whole_solve_max_rel_depth": rel}
+    return rows, {"max_diff_levels": worst, "whole_solve_max_rel_depth": rel}
 
 
 def per_iteration(device: str, quick: bool) -> tuple[list[str], dict]:

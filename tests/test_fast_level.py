@@ -61,14 +61,22 @@ def _batch(scenes, dtype):
     return [torch.stack(list(x)) for x in (d, n, cd, cn, image, K)]
 
 
-def _close(ref, out, depth_rtol, normal_atol, conf_atol):
+def _diffs(ref, out) -> tuple[float, float, float, float]:
+    """The largest differences of a level's ``out`` from ``ref``: relative in depth, absolute in the
+    normals and both confidences (what :func:`_close` bounds; ``benchmarks/device_check.py`` reports them)."""
     d_ref, n_ref, cd_ref, cn_ref = ref
     d, n, cd, cn = out
     rel = (d - d_ref).abs() / d_ref.abs().clamp(min=1e-12)
-    assert float(rel.max()) < depth_rtol
-    assert float((n - n_ref).abs().max()) < normal_atol
-    assert float((cd - cd_ref).abs().max()) < conf_atol
-    assert float((cn - cn_ref).abs().max()) < conf_atol
+    return (float(rel.max()), float((n - n_ref).abs().max()), float((cd - cd_ref).abs().max()),
+            float((cn - cn_ref).abs().max()))  # fmt: skip
+
+
+def _close(ref, out, depth_rtol, normal_atol, conf_atol):
+    depth_rel, normal_abs, conf_d_abs, conf_n_abs = _diffs(ref, out)
+    assert depth_rel < depth_rtol
+    assert normal_abs < normal_atol
+    assert conf_d_abs < conf_atol
+    assert conf_n_abs < conf_atol
 
 
 @pytest.mark.parametrize("scene", list(SCENES))

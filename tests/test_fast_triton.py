@@ -20,12 +20,28 @@ from idnrefine.solver import fast_triton
 HAVE_TRITON = fast_triton.HAVE_TRITON or os.environ.get("TRITON_INTERPRET") == "1"
 ROOT = Path(__file__).resolve().parents[1]
 
+#: (anchor, propagation, mean) the Triton level is checked on against torch, here and by
+#: ``benchmarks/device_check.py``; TOL bounds the differences (``test_fast_level._close``)
+OPTION_SETS = [("current", "plane", "depth"), ("initial", "plane", "depth"), ("initial", "blend", "depth"),
+               ("initial", "blend", "inverse")]  # fmt: skip
+TOL = 1e-4
+
+
+def auto_backend_case(size: int = 128) -> tuple:
+    """``solve()``'s numpy arguments for four planes ``size`` px wide with 2 % of the depth kept."""
+    import numpy as np
+
+    from idnrefine.demo.planes import four_planes
+
+    image, K, depth, _, _ = four_planes(size, f=float(size))
+    keep = np.random.default_rng(0).random(depth.shape) < 0.02
+    return np.where(keep, depth, 0).astype(np.float32), None, image, K, keep.astype(np.float32)
+
 
 @pytest.mark.cuda
 @pytest.mark.skipif(not (torch.cuda.is_available() and fast_triton.HAVE_TRITON), reason="needs CUDA and triton")
 @pytest.mark.parametrize("scene", ["noisy_planes", "sparse", "realish"])
-@pytest.mark.parametrize("anchor,propagation,mean", [("current", "plane", "depth"), ("initial", "plane", "depth"),
-                                                    ("initial", "blend", "depth"), ("initial", "blend", "inverse")])
+@pytest.mark.parametrize("anchor,propagation,mean", OPTION_SETS)
 def test_triton_level_matches_torch_on_cuda(scene, anchor, propagation, mean):
     sys.path.insert(0, str(Path(__file__).parent))
     import test_fast_level as T
@@ -36,7 +52,7 @@ def test_triton_level_matches_torch_on_cuda(scene, anchor, propagation, mean):
     kw = dict(T.LEVEL, iterations=4, anchor=anchor, propagation=propagation, full_slope=0.5, mean=mean)
     ref = _solve_level(d, n, cd, cn, image, K, backend="torch", **kw)
     out = _solve_level(d, n, cd, cn, image, K, backend="triton", **kw)
-    T._close(ref, out, 1e-4, 1e-4, 1e-4)
+    T._close(ref, out, TOL, TOL, TOL)
 
 
 @pytest.mark.cuda
@@ -44,15 +60,12 @@ def test_triton_level_matches_torch_on_cuda(scene, anchor, propagation, mean):
 def test_auto_backend_on_cuda_is_triton_and_matches():
     import numpy as np
 
-    from idnrefine.demo.planes import four_planes
     from idnrefine.solver import solve
 
-    image, K, depth, _, _ = four_planes(128, f=128.0)
-    keep = np.random.default_rng(0).random(depth.shape) < 0.02
-    args = (np.where(keep, depth, 0).astype(np.float32), None, image, K, keep.astype(np.float32))
+    args = auto_backend_case()
     ref = solve(*args, device="cuda", backend="torch")
     out = solve(*args, device="cuda")
-    np.testing.assert_allclose(out.depth, ref.depth, rtol=1e-4)
+    np.testing.assert_allclose(out.depth, ref.depth, rtol=TOL)
 
 
 @pytest.mark.skipif(not fast_triton.HAVE_TRITON, reason="triton not installed")
