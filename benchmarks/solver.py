@@ -583,8 +583,8 @@ def _loop_kernels():
         for t in prange(threads):
             a, d, n, c, r = rows_of(s, t)
             own = (d, (400.0 + c[1]).astype(np.float32), r[0], r[1])
-            # one allocation each, as the kernel's (rows of one array, 4 KB multiples apart, alias:
-            # a load waits on the store at the same address bits, 1.6-2x slower)
+            # one allocation each, as the kernel's: rows of one array lie 4 KB multiples apart, and
+            # exact 4 KB aliasing made the D loop alone 1.6-1.9x slower (benchmarks/README.md)
             z = [np.zeros(s, np.float32) for _ in range(7)]
             sums = (z[0], z[1], z[2], z[3], z[4], z[5], z[6])
             nb = (0, 0, 0, k[0], k[1], k[2], k[3])
